@@ -1,0 +1,357 @@
+"""One validated configuration for controller, plant and tools.
+
+The shipped defaults (``data/default_config.toml``) are the documented values; a user file is
+merged over them key by key, then every value is checked against the schema below (type, unit in
+the key name, allowed range). Any error names the key, the value and what is allowed, so a broken
+configuration is refused before the runtime touches a bus.
+
+Each section is a frozen dataclass. A field's metadata carries its limits:
+``lo``/``hi`` (inclusive), ``choices`` and ``length`` for fixed-size arrays. Sections from other
+modules (the suspension geometry) are plugged in the same way.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+DEFAULT_CONFIG_RESOURCE = "default_config.toml"
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type or out of its allowed range."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        self.key, self.value, self.allowed = key, value, allowed
+        super().__init__(f"configuration error: {key} = {value!r}: {allowed}")
+
+
+def spec(lo: float | None = None, hi: float | None = None, *, choices: tuple | None = None,
+         length: int | None = None, doc: str = "") -> Any:
+    """A required field with limits (no default: the shipped TOML is the single place of defaults)."""
+    return field(metadata={"lo": lo, "hi": hi, "choices": choices, "length": length, "doc": doc})
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class VehicleConfig:
+    gravity_m_per_s2: float = spec(9.0, 10.0)
+    mass_body_kg: float = spec(100.0, 100_000.0)
+    mass_wheel_front_kg: float = spec(5.0, 5_000.0)
+    mass_wheel_rear_kg: float = spec(5.0, 5_000.0)
+    cg_to_front_axle_m: float = spec(0.1, 10.0, doc="a")
+    cg_to_rear_axle_m: float = spec(0.1, 10.0, doc="b")
+    cg_height_m: float = spec(0.1, 5.0, doc="CG height above ground at design load")
+    inertia_xx_kg_m2: float = spec(1.0, 1e7, doc="roll inertia about the CG")
+    inertia_yy_kg_m2: float = spec(1.0, 1e7, doc="pitch inertia about the CG")
+    inertia_zz_kg_m2: float = spec(1.0, 1e7, doc="yaw inertia about the CG")
+    imu_position_m: tuple[float, float, float] = spec(-10.0, 10.0, length=3, doc="IMU relative to CG, body axes")
+    seat_position_m: tuple[float, float, float] = spec(-10.0, 10.0, length=3, doc="driver's seat relative to CG")
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.cg_to_front_axle_m + self.cg_to_rear_axle_m
+
+
+@dataclass(frozen=True)
+class SuspensionConfig:
+    spring_rate_wheel_front_N_per_m: float = spec(1e3, 1e7, doc="spring rate seen at the wheel, design position")
+    spring_rate_wheel_rear_N_per_m: float = spec(1e3, 1e7)
+    tire_stiffness_N_per_m: float = spec(1e4, 1e8)
+    tire_damping_Ns_per_m: float = spec(0.0, 1e5)
+    end_stop_stiffness_N_per_m: float = spec(1e4, 1e9, doc="initial rate of the progressive bump/rebound stops (wheel side)")
+    end_stop_progression_per_m: float = spec(0.0, 1e4, doc="stop force = k x (1 + p x)")
+
+
+@dataclass(frozen=True)
+class DamperConfig:
+    current_A: tuple[float, ...] = spec(0.0, 4.095, doc="characteristic breakpoints, increasing")
+    coefficient_wheel_Ns_per_m: tuple[float, ...] = spec(0.0, 1e6, doc="coefficient at the wheel per current, increasing")
+    motion_ratio: float = spec(0.1, 2.0, doc="nominal damper travel per wheel travel")
+    fail_safe_current_A: float = spec(0.0, 4.095)
+    current_slew_A_per_s: float = spec(0.0, 1e4, doc="0 = no slew limit")
+    actuator_bandwidth_hz: float = spec(1.0, 500.0, doc="-3 dB of the 2nd-order (zeta=1) actuator")
+    deenergised_current_A: float = spec(0.0, 4.095, doc="what the coil falls to when commands stop")
+    command_hold_s: float = spec(0.0, 1.0, doc="driver holds the last command this long, then de-energises")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    default_mode: str = spec(choices=("safe", "sky-cg", "sky-ra"))
+    zeta_heave: float = spec(0.0, 5.0)
+    zeta_pitch: float = spec(0.0, 5.0)
+    zeta_roll: float = spec(0.0, 5.0)
+    roll_couple_split_front: float = spec(0.0, 1.0, doc="0.5 = warp zero")
+    v_eps_m_per_s: float = spec(1e-5, 1.0, doc="blend band around v_rel = 0")
+    allocation_condition_max: float = spec(1.0, 1e12)
+    heave_velocity_corner_hz: float = spec(0.001, 10.0, doc="drift control of the integrated heave velocity")
+    strut_velocity_filter_hz: float = spec(1.0, 50.0, doc="low-pass on the strut derivative")
+
+
+@dataclass(frozen=True)
+class SupervisionConfig:
+    timeout_cycles: int = spec(1, 100)
+    recovery_debounce_s: float = spec(0.0, 60.0)
+    saturation_margin_lsb: int = spec(0, 100, doc="a value this close to the signal limit counts as saturated")
+    strut_rate_max_mm_per_s: float = spec(1.0, 1e5)
+    accel_rate_max_m_per_s3: float = spec(1.0, 1e6)
+    gyro_rate_max_rad_per_s2: float = spec(0.1, 1e5)
+    stuck_cycles: int = spec(2, 100_000, doc="identical raw value this long while others move")
+    stuck_motion_min: float = spec(0.0, 1e3, doc="other sensors' change (raw LSB) that counts as moving")
+    strut_defl_limit_mm: float = spec(1.0, 204.7, doc="plausible |strut deflection|")
+    accel_limit_m_per_s2: float = spec(1.0, 32.767)
+    gyro_limit_rad_per_s: float = spec(0.1, 3.2767)
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    period_s: float = spec(0.001, 1.0)
+    realtime_priority: int = spec(0, 99, doc="SCHED_FIFO priority, 0 = do not ask")
+    cpu_affinity: tuple[int, ...] = spec(0, 1023, doc="empty = no pinning")
+    gc_freeze: bool = spec()
+    lateness_window_s: float = spec(0.1, 60.0)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str = spec(choices=("socketcan", "virtual", "udp_multicast"))
+    channel: str = spec()
+    bitrate: int = spec(10_000, 1_000_000)
+    receive_buffer_bytes: int = spec(0, 1 << 30, doc="SO_RCVBUF(FORCE) for the bus socket; 0 = leave")
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    rotate_max_bytes: int = spec(0, 1 << 40, doc="0 = no rotation")
+    rotate_count: int = spec(1, 10_000)
+    compress_rotated: bool = spec()
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    step_hz: float = spec(500.0, 100_000.0)
+    strut_noise_mm: float = spec(0.0, 10.0)
+    accel_noise_m_per_s2: float = spec(0.0, 10.0)
+    gyro_noise_rad_per_s: float = spec(0.0, 1.0)
+    accel_bias_m_per_s2: tuple[float, float, float] = spec(-5.0, 5.0, length=3)
+    gyro_bias_rad_per_s: tuple[float, float, float] = spec(-0.5, 0.5, length=3)
+    sensor_phase_s: float = spec(0.0, 0.01, doc="offset of the sensor frames within the 10 ms cycle")
+
+
+# Sections contributed by other modules register here (name -> dataclass).
+EXTRA_SECTIONS: dict[str, type] = {}
+
+
+def _geometry_section() -> type | None:
+    try:
+        from firmware_py.kinematics.geometry import GeometryConfig  # noqa: PLC0415
+    except ImportError:
+        return None
+    return GeometryConfig
+
+
+@dataclass(frozen=True)
+class Config:
+    vehicle: VehicleConfig
+    suspension: SuspensionConfig
+    damper: DamperConfig
+    controller: ControllerConfig
+    supervision: SupervisionConfig
+    runtime: RuntimeConfig
+    bus: BusConfig
+    logging: LoggingConfig
+    plant: PlantConfig
+    geometry: Any = None
+    source: str = "<defaults>"
+    sha256: str = ""
+
+    def to_dict(self) -> dict:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if dataclasses.is_dataclass(v):
+                out[f.name] = _to_plain(v)
+        out["damper"].update(_damper_derived(self))
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _damper_derived(cfg: Config) -> dict:
+    d = cfg.damper
+    return {"coefficient_min_wheel_Ns_per_m": min(d.coefficient_wheel_Ns_per_m),
+            "coefficient_max_wheel_Ns_per_m": max(d.coefficient_wheel_Ns_per_m)}
+
+
+def _to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_to_plain(v) for v in obj]
+    return obj
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+def _check_number(key: str, value: Any, meta: Mapping, integer: bool) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(key, value, "must be an integer" if integer else "must be a number")
+    if integer and not isinstance(value, int):
+        raise ConfigError(key, value, "must be an integer")
+    if not math.isfinite(value):
+        raise ConfigError(key, value, "must be finite")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(key, value, f"allowed range is [{lo}, {hi}]")
+    return value if integer else float(value)
+
+
+def _convert(key: str, value: Any, tp: Any, meta: Mapping) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(key, value, "must be a table")
+        return build_section(tp, value, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(key, value, "must be an array")
+        length = meta.get("length")
+        if length is not None and len(value) != length:
+            raise ConfigError(key, value, f"must have exactly {length} elements")
+        elem = args[0]
+        return tuple(_convert(f"{key}[{i}]", v, elem, meta) for i, v in enumerate(value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, value, "must be true or false")
+        return value
+    if tp is int:
+        return _check_number(key, value, meta, True)
+    if tp is float:
+        return _check_number(key, value, meta, False)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, value, "must be a string")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(key, value, f"must be one of {', '.join(choices)}")
+        return value
+    raise TypeError(f"unsupported schema type for {key}: {tp}")  # a programming error, not input
+
+
+def build_section(cls: type, values: Mapping, prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    for k in values:
+        if k not in names:
+            raise ConfigError(f"{prefix}.{k}", values[k], f"unknown key (known: {', '.join(names)})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        key = f"{prefix}.{f.name}"
+        if f.name not in values:
+            raise ConfigError(key, None, "missing")
+        kwargs[f.name] = _convert(key, values[f.name], hints[f.name], f.metadata)
+    obj = cls(**kwargs)
+    check = getattr(obj, "validate", None)
+    if callable(check):
+        check()  # cross-field checks of the section; raise ConfigError
+    return obj
+
+
+def _merge(base: dict, over: Mapping, prefix: str = "") -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping) and isinstance(base.get(k), Mapping):
+            out[k] = _merge(base[k], v, key + ".")
+        elif k not in base:
+            raise ConfigError(key, v, "unknown key")
+        else:
+            out[k] = v
+    return out
+
+
+def default_config_text() -> str:
+    return resources.files("firmware_py.data").joinpath(DEFAULT_CONFIG_RESOURCE).read_text("utf-8")
+
+
+def _parse_toml(text: str, source: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, "<file>", f"not valid TOML: {exc}") from None
+
+
+def _section_types() -> dict[str, type]:
+    hints = typing.get_type_hints(Config)
+    sections = {f.name: hints[f.name] for f in dataclasses.fields(Config)
+                if dataclasses.is_dataclass(hints[f.name])}
+    geometry = _geometry_section()
+    if geometry is not None:
+        sections["geometry"] = geometry
+    sections.update(EXTRA_SECTIONS)
+    return sections
+
+
+def load_config(path: str | Path | None = None, overrides: Mapping | None = None) -> Config:
+    """Load defaults, merge the user's file and ``overrides`` over them, validate everything."""
+    raw = _parse_toml(default_config_text(), "<defaults>")
+    text_for_hash = default_config_text()
+    source = "<defaults>"
+    if path is not None:
+        p = Path(path)
+        try:
+            user_text = p.read_text("utf-8")
+        except OSError as exc:
+            raise ConfigError(str(p), "<file>", f"cannot be read: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(str(p), "<file>", "must be UTF-8 text") from None
+        raw = _merge(raw, _parse_toml(user_text, str(p)))
+        text_for_hash += "\n" + user_text
+        source = str(p)
+    if overrides:
+        raw = _merge(raw, overrides)
+    sections = _section_types()
+    built: dict[str, Any] = {}
+    for name, cls in sections.items():
+        if name not in raw:
+            raise ConfigError(name, None, "missing section")
+        if not isinstance(raw[name], Mapping):
+            raise ConfigError(name, raw[name], "must be a table")
+        built[name] = build_section(cls, raw[name], name)
+    for name in raw:
+        if name not in sections:
+            raise ConfigError(name, raw[name], f"unknown section (known: {', '.join(sections)})")
+    digest = hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest()
+    cfg = Config(**built, source=source, sha256=digest)
+    _cross_checks(cfg)
+    return cfg
+
+
+def _cross_checks(cfg: Config) -> None:
+    d = cfg.damper
+    if len(d.current_A) != len(d.coefficient_wheel_Ns_per_m) or len(d.current_A) < 2:
+        raise ConfigError("damper.coefficient_wheel_Ns_per_m", list(d.coefficient_wheel_Ns_per_m),
+                          f"needs >= 2 values, as many as damper.current_A ({len(d.current_A)})")
+    if any(b <= a for a, b in zip(d.current_A, d.current_A[1:])):
+        raise ConfigError("damper.current_A", list(d.current_A), "must be strictly increasing")
+    if any(b <= a for a, b in zip(d.coefficient_wheel_Ns_per_m, d.coefficient_wheel_Ns_per_m[1:])):
+        raise ConfigError("damper.coefficient_wheel_Ns_per_m", list(d.coefficient_wheel_Ns_per_m),
+                          "must be strictly increasing with current (the inverse map needs it)")
+    for key in ("fail_safe_current_A", "deenergised_current_A"):
+        v = getattr(d, key)
+        if not d.current_A[0] <= v <= d.current_A[-1]:
+            raise ConfigError(f"damper.{key}", v, f"allowed range is [{d.current_A[0]}, {d.current_A[-1]}]")
