@@ -1,0 +1,45 @@
+"""``python -m firmware_py VERB ...``: each verb is a thin layer over a library call."""
+from __future__ import annotations
+
+import importlib
+import sys
+
+from firmware_py.config import ConfigError
+
+VERBS = {
+    "run": ("firmware_py.runner", "run the controller on a CAN bus (100 Hz)"),
+    "config": ("firmware_py.config_cli", "print the effective, validated configuration"),
+    "rcmap": ("firmware_py.kinematics.cli", "build, check or plot the roll-centre map"),
+    "replay": ("firmware_py.replay", "replay a recorded CAN log through the controller"),
+    "monitor": ("firmware_py.monitor", "live terminal view of the controller on a bus"),
+    "service": ("firmware_py.service", "print or install the systemd unit"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: python -m firmware_py VERB [options]", "", "verbs:"]
+    lines += [f"  {verb:<8} {text}" for verb, (_, text) in VERBS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(f"error: unknown verb {verb!r}\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(VERBS[verb][0])
+    try:
+        return int(module.main(rest) or 0)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
