@@ -110,6 +110,12 @@ class SupervisionConfig:
     strut_defl_limit_mm: float = spec(1.0, 204.7, doc="plausible |strut deflection|")
     accel_limit_m_per_s2: float = spec(1.0, 32.767)
     gyro_limit_rad_per_s: float = spec(0.1, 3.2767)
+    stuck_signals: tuple[str, ...] = spec(choices=(
+        "StrutDefl_FL", "StrutDefl_FR", "StrutDefl_RL", "StrutDefl_RR", "AccelX", "AccelY",
+        "AccelZ", "RollRate", "PitchRate", "YawRate"), doc="signals checked for a stuck value")
+    e2e_window_frames: int = spec(1, 1000, doc="E2E state window: last N received frames per ID")
+    e2e_errors_max: int = spec(0, 1000, doc="more E2E errors than this in the window = persisting")
+    overrun_safe_count: int = spec(0, 1000, doc="this many overruns within runtime.lateness_window_s -> SAFE; 0 = never")
 
 
 @dataclass(frozen=True)
@@ -127,6 +133,7 @@ class BusConfig:
     channel: str = spec()
     bitrate: int = spec(10_000, 1_000_000)
     receive_buffer_bytes: int = spec(0, 1 << 30, doc="SO_RCVBUF(FORCE) for the bus socket; 0 = leave")
+    use_python_can_config: bool = spec(doc="without --interface: take the bus from python-can's can.rc / CAN_* environment")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,177 @@
+"""State estimation from the CAN-matrix signals only (strut deflections, IMU specific force and
+body rates).
+
+Body (``BodyStateEstimator``)
+-----------------------------
+* Rates: p, q, r are the gyro signals (a rigid body has one angular velocity everywhere). Gyro
+  bias is not estimated (nothing in the CAN matrix observes it).
+* Attitude (roll φ, pitch θ), needed only to project the specific force on the vertical: a
+  complementary filter. Low frequencies come from the strut-derived body attitude relative to the
+  wheel-contact plane (least-squares plane through the wheel travels at the design arms; three
+  valid corners determine it exactly), high frequencies from the Euler-angle rates
+  φ̇ = p + tanθ (q sinφ + r cosφ), θ̇ = q cosφ − r sinφ. One first-order low-pass at
+  ``attitude_corner_hz`` (w_a) realises both: φ̂ = w_a/(s + w_a) · (φ_strut + φ̇ / w_a). A gyro bias
+  b leaves a constant attitude error b / w_a; a road grade appears as attitude error. Both only
+  change the vertical projection to second order (1 − cos) or by a constant, which the heave
+  high-pass removes.
+* Lever arm: the IMU at r (``vehicle.imu_position_m``) measures f_imu = f_cg + ω̇×r + ω×(ω×r)
+  (rigid body, body axes). Both terms are removed; ω̇ is the band-limited derivative of the gyro
+  signals (same filter as the strut velocity, so its lag is the one stated there). Neglected: the
+  lag of ω̇, IMU misalignment to the body axes, and the body's flexibility.
+* Heave velocity at the CG (vertical, world z, up +): a_v = u·f_cg − g with
+  u = (−sinθ, sinφ cosθ, cosφ cosθ) the world vertical in body axes, then
+  ż = s / (s + w_h)² · a_v: a first-order high-pass followed by a leaky integrator, both at
+  ``heave_velocity_corner_hz`` (w_h). The double corner makes a constant accelerometer bias (and
+  any gravity mismatch) produce *zero* steady-state velocity, not b / w_h. Response to body
+  motion at frequency W: gain W² / (W² + w_h²), phase lead 2 atan(w_h / W) (0.05 Hz corner:
+  gain 0.9972 and lead 6.1° at the 0.94 Hz heave mode, 0.9975 and 5.7° at 1 Hz).
+
+Corners (``StrutVelocityEstimator``)
+------------------------------------
+Strut deflection rate by the band-limited derivative w_s s / (s + w_s) at
+``strut_velocity_filter_hz`` (Tustin, low-frequency lag 1 / w_s = 8.0 ms at 20 Hz; 2.9° at
+1 Hz, 27° at 10 Hz). Damper relative velocity at the wheel, extension positive:
+v_rel = ż2 − ż1 = −(d defl / dt) / MR (deflection is compression +, MR = strut travel per wheel
+travel from the kinematic map). An invalid corner holds its last value; when it returns its filter
+restarts on the first valid sample (no derivative kick from the gap).
+"""
+from __future__ import annotations
+
+import math
+
+from firmware_py.control.allocation import invert_in_place
+from firmware_py.control.filters import FirstOrderFilter
+
+NO_CORNER_LOST = -1
+SEVERAL_CORNERS_LOST = 4
+
+
+def lost_corner_index(valid) -> int:
+    """-1 when all four are valid, the corner index when exactly one is invalid, else 4."""
+    lost = NO_CORNER_LOST
+    for j in range(4):
+        if not valid[j]:
+            if lost != NO_CORNER_LOST:
+                return SEVERAL_CORNERS_LOST
+            lost = j
+    return lost
+
+
+def attitude_plane_operator(arm_x, arm_y, lost: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Rows (pitch, roll) mapping the four wheel travels to the body attitude relative to the
+    wheel-contact plane, by least squares on ``−w_i = z − x_i θ + y_i φ`` (the lost corner gets
+    weight 0)."""
+    use = [j != lost for j in range(4)]
+    rows = [(1.0, -arm_x[j], arm_y[j]) for j in range(4)]
+    normal = [[sum(rows[j][p] * rows[j][q] for j in range(4) if use[j]) for q in range(3)] for p in range(3)]
+    inverse = [[0.0] * 3 for _ in range(3)]
+    if not invert_in_place(normal, inverse, 3):
+        raise ValueError(f"design arms x={list(arm_x)} y={list(arm_y)} do not span a plane")
+    # (z, θ, φ) = N^-1 A^T (−w)
+    op = [[-(sum(inverse[p][q] * rows[j][q] for q in range(3))) if use[j] else 0.0 for j in range(4)]
+          for p in range(3)]
+    return tuple(op[1]), tuple(op[2])
+
+
+class BodyStateEstimator:
+    __slots__ = ("gravity", "imu_x", "imu_y", "imu_z", "_attitude_w", "_plane_ops",
+                 "_dp", "_dq", "_dr", "_roll_lp", "_pitch_lp", "_heave_hp", "_heave_int",
+                 "roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "roll_strut", "pitch_strut",
+                 "vertical_accel", "heave_velocity", "_primed")
+
+    def __init__(self, *, gravity: float, imu_position_m, design_arm_x, design_arm_y, period_s: float,
+                 heave_corner_hz: float, attitude_corner_hz: float, derivative_corner_hz: float):
+        self.gravity = float(gravity)
+        self.imu_x, self.imu_y, self.imu_z = (float(v) for v in imu_position_m)
+        self._attitude_w = 2.0 * math.pi * attitude_corner_hz
+        self._plane_ops = tuple(attitude_plane_operator(design_arm_x, design_arm_y, lost)
+                                for lost in (0, 1, 2, 3, NO_CORNER_LOST))
+        self._dp = FirstOrderFilter.derivative(derivative_corner_hz, period_s)
+        self._dq = FirstOrderFilter.derivative(derivative_corner_hz, period_s)
+        self._dr = FirstOrderFilter.derivative(derivative_corner_hz, period_s)
+        self._roll_lp = FirstOrderFilter.low_pass(attitude_corner_hz, period_s)
+        self._pitch_lp = FirstOrderFilter.low_pass(attitude_corner_hz, period_s)
+        self._heave_hp = FirstOrderFilter.high_pass(heave_corner_hz, period_s)
+        self._heave_int = FirstOrderFilter.leaky_integrator(heave_corner_hz, period_s)
+        self.reset()
+
+    def reset(self) -> None:
+        for f in (self._dp, self._dq, self._dr, self._roll_lp, self._pitch_lp, self._heave_hp, self._heave_int):
+            f.reset()
+        self.roll_rate = self.pitch_rate = self.yaw_rate = 0.0
+        self.roll = self.pitch = self.roll_strut = self.pitch_strut = 0.0
+        self.vertical_accel = self.heave_velocity = 0.0
+        self._primed = False
+
+    def update(self, accel, rates, wheel_travel, lost: int) -> None:
+        """One sample: specific force at the IMU (3), body rates (3), wheel travels (4, bump +),
+        index of the one invalid strut (-1 none; 4 = several: the strut attitude is held)."""
+        p, q, r = rates[0], rates[1], rates[2]
+        self.roll_rate, self.pitch_rate, self.yaw_rate = p, q, r
+
+        if lost != SEVERAL_CORNERS_LOST:
+            pitch_row, roll_row = self._plane_ops[lost]
+            w0, w1, w2, w3 = wheel_travel[0], wheel_travel[1], wheel_travel[2], wheel_travel[3]
+            self.pitch_strut = pitch_row[0] * w0 + pitch_row[1] * w1 + pitch_row[2] * w2 + pitch_row[3] * w3
+            self.roll_strut = roll_row[0] * w0 + roll_row[1] * w1 + roll_row[2] * w2 + roll_row[3] * w3
+        if self._primed:
+            sin_roll, cos_roll = math.sin(self.roll), math.cos(self.roll)
+            roll_dot = p + math.tan(self.pitch) * (q * sin_roll + r * cos_roll)
+            pitch_dot = q * cos_roll - r * sin_roll
+        else:
+            roll_dot, pitch_dot = p, q
+            self._primed = True
+        inv_w = 1.0 / self._attitude_w
+        roll = self._roll_lp.update(self.roll_strut + roll_dot * inv_w)
+        pitch = self._pitch_lp.update(self.pitch_strut + pitch_dot * inv_w)
+        self.roll, self.pitch = roll, pitch
+
+        pd, qd, rd = self._dp.update(p), self._dq.update(q), self._dr.update(r)
+        rx, ry, rz = self.imu_x, self.imu_y, self.imu_z
+        w_dot_r = p * rx + q * ry + r * rz
+        w_sq = p * p + q * q + r * r
+        fx = accel[0] - (qd * rz - rd * ry) - (p * w_dot_r - rx * w_sq)
+        fy = accel[1] - (rd * rx - pd * rz) - (q * w_dot_r - ry * w_sq)
+        fz = accel[2] - (pd * ry - qd * rx) - (r * w_dot_r - rz * w_sq)
+        cos_pitch = math.cos(pitch)
+        a_v = (-math.sin(pitch) * fx + math.sin(roll) * cos_pitch * fy + math.cos(roll) * cos_pitch * fz
+               - self.gravity)
+        self.vertical_accel = a_v
+        self.heave_velocity = self._heave_int.update(self._heave_hp.update(a_v))
+
+
+class StrutVelocityEstimator:
+    __slots__ = ("_filters", "_was_valid", "deflection_rate", "deflection_held")
+
+    def __init__(self, *, period_s: float, corner_hz: float):
+        self._filters = tuple(FirstOrderFilter.derivative(corner_hz, period_s) for _ in range(4))
+        self._was_valid = [False, False, False, False]
+        self.deflection_rate = [0.0, 0.0, 0.0, 0.0]
+        self.deflection_held = [0.0, 0.0, 0.0, 0.0]
+
+    def reset(self) -> None:
+        for j in range(4):
+            self._filters[j].reset()
+            self._was_valid[j] = False
+            self.deflection_rate[j] = 0.0
+            self.deflection_held[j] = 0.0
+
+    def update(self, deflection_m, valid) -> None:
+        """Deflection rates (compression +, m/s); invalid corners keep their last deflection and
+        report rate 0."""
+        filters, was_valid, rate, held = self._filters, self._was_valid, self.deflection_rate, self.deflection_held
+        for j in range(4):
+            if valid[j]:
+                d = deflection_m[j]
+                held[j] = d
+                rate[j] = filters[j].update(d) if was_valid[j] else filters[j].restart(d)
+                was_valid[j] = True
+            else:
+                rate[j] = 0.0
+                was_valid[j] = False
+
+    def relative_velocity(self, motion_ratio, out: list[float]) -> None:
+        """v_rel = ż2 − ż1 (extension +) at the wheel = −(d defl/dt) / MR."""
+        rate = self.deflection_rate
+        for j in range(4):
+            out[j] = -rate[j] / motion_ratio[j]

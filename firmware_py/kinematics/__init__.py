@@ -1,0 +1,1 @@
+"""Suspension kinematics: geometry, direct linkage solution, roll-axis frame, roll-centre map."""

@@ -1,0 +1,311 @@
+"""Receive-side supervision: E2E, deadlines and signal plausibility of the frames SUSP receives.
+
+Everything here works on the timestamps it is given (frame reception times and cycle times in one
+clock domain), never on a clock of its own, so a replay or a lockstep simulation reaches exactly
+the decisions the real-time loop reaches.
+
+Validity with recovery debounce: an input (a frame's deadline, a frame's E2E window, one signal's
+plausibility) goes invalid at once when its fault is seen and becomes valid again only after it
+has been fault-free for ``supervision.recovery_debounce_s``. Inputs that were never received are
+*unavailable*, not faulted: the controller stays in INIT without a debounce.
+
+Plausibility of one signal sample (first failing check wins):
+- saturation: the raw value is within ``saturation_margin_lsb`` of the signal's DBC limits
+  (a sensor pinned at its end of scale),
+- range: ``|physical| >`` the configured plausible limit,
+- rate: change from the previous accepted sample of the same frame, divided by the sender time
+  between the two (E2E counter difference x DBC cycle time, not the jittery reception times),
+  above the physically possible rate,
+- stuck: the raw value bit-identical for ``stuck_cycles`` samples while at least one other
+  supervised signal moved by ``stuck_motion_min`` raw LSB since the run began (a vehicle at rest
+  with all sensors frozen is not a stuck sensor).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from firmware_py.codec import (IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ, COUNTER_MODULO,
+                               E2EReceiver, E2EStatus, load_database, received_frame_ids)
+
+STRUT_SIGNALS = ("StrutDefl_FL", "StrutDefl_FR", "StrutDefl_RL", "StrutDefl_RR")
+ACCEL_SIGNALS = ("AccelX", "AccelY", "AccelZ")
+RATE_SIGNALS = ("RollRate", "PitchRate", "YawRate")
+ESSENTIAL_FRAMES = (STRUT_POS, IMU_ACCEL, IMU_RATE)
+# Floating point cycle times (k * period) minus reception times must not turn "exactly three
+# cycles" into "more than three cycles".
+DEADLINE_TOLERANCE_S = 1e-6
+
+
+class PlausibilityFault(enum.Enum):
+    SATURATION = "saturation"
+    RANGE = "range"
+    RATE = "rate"
+    STUCK = "stuck"
+
+
+class DebouncedValidity:
+    """Invalid at once on a fault; valid again after ``debounce_s`` without one."""
+
+    __slots__ = ("debounce_s", "ok_now", "last_fault_t")
+
+    def __init__(self, debounce_s: float):
+        self.debounce_s = debounce_s
+        self.ok_now = True
+        self.last_fault_t = -math.inf
+
+    def fault(self, t_s: float) -> None:
+        self.ok_now = False
+        if t_s > self.last_fault_t:
+            self.last_fault_t = t_s
+
+    def clear(self) -> None:
+        self.ok_now = True
+
+    def valid(self, t_s: float) -> bool:
+        # The tolerance keeps "exactly debounce_s later" from failing on float grid times.
+        return self.ok_now and (t_s - self.last_fault_t) >= self.debounce_s - DEADLINE_TOLERANCE_S
+
+
+@dataclass(slots=True)
+class SignalMonitor:
+    """Plausibility state of one received signal."""
+    name: str
+    frame_id: int
+    index: int                 # position in Supervisor.raw (all supervised signals)
+    scale: float
+    offset: float
+    raw_min: int
+    raw_max: int
+    limit: float               # plausible |physical| (DBC units)
+    rate_max: float            # plausible |d physical / dt| (DBC units per s)
+    stuck_checked: bool
+    validity: DebouncedValidity
+    raw: int | None = None
+    physical: float = 0.0
+    last_plausible: float = 0.0
+    fault: PlausibilityFault | None = None
+    same_count: int = 0
+    run_reference: list = field(default_factory=list)   # all raws when the current run began
+    others_moved: bool = False
+
+
+@dataclass(slots=True)
+class FrameMonitor:
+    """Deadline and E2E window of one received frame ID."""
+    frame_id: int
+    name: str
+    cycle_s: float
+    timeout_s: float
+    deadline: DebouncedValidity
+    e2e: DebouncedValidity
+    window: deque
+    window_errors: int = 0
+    last_accepted_t: float | None = None
+    last_counter: int | None = None
+    lost: bool = False
+    loss_events: int = 0
+    accepted: int = 0
+    rejected: int = 0
+
+    @property
+    def available(self) -> bool:
+        return self.last_accepted_t is not None
+
+
+class Supervisor:
+    """E2E check, deadlines and plausibility of the frames received by SUSP."""
+
+    def __init__(self, config, db=None):
+        sup = config.supervision
+        self.config = sup
+        self.db = db or load_database()
+        self.e2e = E2EReceiver()
+        self.received_ids = received_frame_ids(self.db)
+        self.frames: dict[int, FrameMonitor] = {}
+        for frame_id in sorted(self.received_ids):
+            msg = self.db.get_message_by_frame_id(frame_id)
+            cycle = msg.cycle_time / 1000.0
+            self.frames[frame_id] = FrameMonitor(
+                frame_id=frame_id, name=msg.name, cycle_s=cycle,
+                timeout_s=sup.timeout_cycles * cycle,
+                deadline=DebouncedValidity(sup.recovery_debounce_s),
+                e2e=DebouncedValidity(sup.recovery_debounce_s),
+                window=deque(maxlen=sup.e2e_window_frames))
+        limits = {}
+        for name in STRUT_SIGNALS:
+            limits[name] = (sup.strut_defl_limit_mm, sup.strut_rate_max_mm_per_s)
+        for name in ACCEL_SIGNALS:
+            limits[name] = (sup.accel_limit_m_per_s2, sup.accel_rate_max_m_per_s3)
+        for name in RATE_SIGNALS:
+            limits[name] = (sup.gyro_limit_rad_per_s, sup.gyro_rate_max_rad_per_s2)
+        self.signals: dict[str, SignalMonitor] = {}
+        self._by_frame: dict[int, list[SignalMonitor]] = {}
+        self._messages = {}
+        for frame_id in ESSENTIAL_FRAMES:
+            msg = self.db.get_message_by_frame_id(frame_id)
+            self._messages[frame_id] = msg
+            monitors = []
+            for sig in msg.signals:
+                if sig.name not in limits:
+                    continue
+                limit, rate_max = limits[sig.name]
+                monitor = SignalMonitor(
+                    name=sig.name, frame_id=frame_id, index=len(self.signals),
+                    scale=float(sig.scale), offset=float(sig.offset),
+                    raw_min=round((sig.minimum - sig.offset) / sig.scale),
+                    raw_max=round((sig.maximum - sig.offset) / sig.scale),
+                    limit=limit, rate_max=rate_max,
+                    stuck_checked=sig.name in sup.stuck_signals,
+                    validity=DebouncedValidity(sup.recovery_debounce_s))
+                self.signals[sig.name] = monitor
+                monitors.append(monitor)
+            self._by_frame[frame_id] = monitors
+        self.raw: list[int | None] = [None] * len(self.signals)
+        self.mode_msg = self.db.get_message_by_frame_id(SUSP_MODE_REQ)
+        self.mode_req_raw: int | None = None
+        self.plausibility_counts: dict[tuple[str, str], int] = {}
+
+    # ----------------------------------------------------------------------------------------
+    # reception
+    # ----------------------------------------------------------------------------------------
+    def on_frame(self, frame_id: int, data: bytes, timestamp: float) -> E2EStatus:
+        """A standard data frame with an ID SUSP receives; returns the E2E verdict."""
+        frame = self.frames[frame_id]
+        status = self.e2e.check(frame_id, data)
+        accepted = status.accepted
+        self._e2e_window(frame, not accepted, timestamp)
+        if not accepted:
+            frame.rejected += 1
+            return status
+        frame.accepted += 1
+        previous_counter = frame.last_counter
+        frame.last_counter = data[1] & 0x0F
+        frame.last_accepted_t = timestamp
+        if frame.lost:
+            frame.lost = False
+            frame.deadline.clear()
+        if frame_id == SUSP_MODE_REQ:
+            self.mode_req_raw = self.mode_msg.decode(data, scaling=False, decode_choices=False)["ModeReq"]
+            return status
+        # Sender time between this sample and the previous one of the same frame; None after a
+        # (re)start, where no rate can be formed.
+        dt = None
+        if previous_counter is not None and status is E2EStatus.OK:
+            gap = (frame.last_counter - previous_counter) % COUNTER_MODULO
+            if gap:
+                dt = gap * frame.cycle_s
+        values = self._messages[frame_id].decode(data, scaling=False, decode_choices=False)
+        self._check_samples(self._by_frame[frame_id], values, dt, timestamp)
+        return status
+
+    def _e2e_window(self, frame: FrameMonitor, error: bool, t_s: float) -> None:
+        window = frame.window
+        if len(window) == window.maxlen and window[0]:
+            frame.window_errors -= 1
+        window.append(error)
+        if error:
+            frame.window_errors += 1
+        if frame.window_errors > self.config.e2e_errors_max:
+            frame.e2e.fault(t_s)
+        else:
+            frame.e2e.clear()
+
+    def _check_samples(self, monitors: list[SignalMonitor], values: dict, dt: float | None,
+                       t_s: float) -> None:
+        sup = self.config
+        raws = self.raw
+        margin = sup.saturation_margin_lsb
+        changed = []
+        for m in monitors:
+            raw = int(values[m.name])
+            physical = raw * m.scale + m.offset
+            previous_raw, previous_physical = m.raw, m.physical
+            m.raw, m.physical = raw, physical
+            raws[m.index] = raw
+            if raw == previous_raw:
+                m.same_count += 1
+            else:
+                m.same_count = 1
+                changed.append(m)
+            fault = None
+            if raw <= m.raw_min + margin or raw >= m.raw_max - margin:
+                fault = PlausibilityFault.SATURATION
+            elif abs(physical) > m.limit:
+                fault = PlausibilityFault.RANGE
+            elif (dt is not None and previous_raw is not None
+                  and abs(physical - previous_physical) > m.rate_max * dt):
+                fault = PlausibilityFault.RATE
+            m.fault = fault
+        # A new run snapshots everybody; a signal whose run goes on checks whether the others of
+        # this frame (the only raws that changed now) moved far enough from its snapshot.
+        for m in changed:
+            m.run_reference = list(raws)
+            m.others_moved = False
+        for s in self.signals.values():
+            if not s.stuck_checked or s.others_moved or s.raw is None or s in changed:
+                continue
+            ref = s.run_reference
+            for m in monitors:
+                if m is s or ref[m.index] is None:
+                    continue
+                if abs(m.raw - ref[m.index]) >= sup.stuck_motion_min:
+                    s.others_moved = True
+                    break
+        for m in monitors:
+            if (m.fault is None and m.stuck_checked and m.others_moved
+                    and m.same_count >= sup.stuck_cycles):
+                m.fault = PlausibilityFault.STUCK
+            if m.fault is None:
+                m.validity.clear()
+                m.last_plausible = m.physical
+            else:
+                m.validity.fault(t_s)
+                key = (m.name, m.fault.value)
+                self.plausibility_counts[key] = self.plausibility_counts.get(key, 0) + 1
+
+    # ----------------------------------------------------------------------------------------
+    # per cycle
+    # ----------------------------------------------------------------------------------------
+    def update_deadlines(self, t_s: float) -> list[FrameMonitor]:
+        """Marks frames lost whose deadline expired by ``t_s``; returns the newly lost ones."""
+        newly_lost = []
+        for frame in self.frames.values():
+            if frame.last_accepted_t is None:
+                continue
+            if t_s - frame.last_accepted_t > frame.timeout_s + DEADLINE_TOLERANCE_S:
+                frame.deadline.fault(t_s)
+                if not frame.lost:
+                    frame.lost = True
+                    frame.loss_events += 1
+                    newly_lost.append(frame)
+                    # The sender may restart its alive counter anywhere after an outage.
+                    self.e2e.forget(frame.frame_id)
+                    frame.last_counter = None
+        return newly_lost
+
+    def frame_valid(self, frame_id: int, t_s: float) -> bool:
+        frame = self.frames[frame_id]
+        return frame.available and frame.deadline.valid(t_s) and frame.e2e.valid(t_s)
+
+    def e2e_error_present(self) -> bool:
+        return any(f.window_errors for f in self.frames.values())
+
+    def e2e_persisting(self, frame_id: int, t_s: float) -> bool:
+        return not self.frames[frame_id].e2e.valid(t_s)
+
+    def signal_valid(self, name: str, t_s: float) -> bool:
+        m = self.signals[name]
+        return m.raw is not None and m.validity.valid(t_s)
+
+    def implausible_now(self) -> list[SignalMonitor]:
+        return [m for m in self.signals.values() if m.fault is not None]
+
+    def mode_request(self) -> int | None:
+        """The latest accepted ModeReq raw value while SUSP_MODE_REQ is not lost, else None."""
+        frame = self.frames[SUSP_MODE_REQ]
+        if frame.last_accepted_t is None or frame.lost:
+            return None
+        return self.mode_req_raw

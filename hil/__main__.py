@@ -1,0 +1,136 @@
+"""``python -m hil VERB ...``: each verb is a thin layer over a library function.
+
+    run       one closed-loop (or passive) run -> metrics.json, can.log, report.png
+              (hil.harness.run_closed_loop)
+    compare   the reference's 12 cases for every controller, side by side with [T] tables 5-11
+              (hil.compare.run_comparison)
+    demo      the short comparison of the README (hil.compare.run_demo)
+    vcan-vm   the qemu VM with a real Linux vcan stack (hil.vcan_vm)
+    bench     timing benchmark of the controller cycle (hil.bench)
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra")
+BUSES = ("virtual", "udp_multicast", "socketcan")
+
+# Verbs implemented in modules other helpers own: imported only when asked for, so a missing
+# module is a clear message and not a traceback at every start.
+DELEGATED = {
+    "vcan-vm": ("hil.vcan_vm", "start/stop/run inside the vcan qemu VM"),
+    "bench": ("hil.bench", "benchmark the controller cycle"),
+}
+
+
+def _run_parser(sub) -> None:
+    p = sub.add_parser("run", help="one run: metrics.json, can.log, report.png")
+    p.add_argument("--controller", required=True, choices=CONTROLLERS)
+    p.add_argument("--track", required=True, help="track name (python -m plant_sim tracks)")
+    p.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
+    p.add_argument("--duration", type=float, default=None, help="seconds; default: the track's")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--bus", choices=BUSES, default="virtual")
+    p.add_argument("--channel", default=None,
+                   help="bus channel (default: a private virtual channel, the udp_multicast "
+                        "default group, or vcan0 for socketcan)")
+    p.add_argument("--realtime", action="store_true",
+                   help="separate processes only: controller on its clock trigger at 100 Hz "
+                        "wall time, plant in real time (default: lockstep on frames)")
+    p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
+    p.add_argument("--config", default=None, help="TOML merged over the defaults")
+    p.add_argument("--out", required=True, type=Path)
+
+
+def _compare_parser(sub) -> None:
+    p = sub.add_parser("compare", help="the reference's 12 cases, every controller, vs [T] tables 5-11")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, not the comparison)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: CPU count)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--config", default=None)
+
+
+def _demo_parser(sub) -> None:
+    p = sub.add_parser("demo", help="passive vs sky-cg vs sky-ra on iso-rough 10 km/h and washboard-asym")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--jobs", type=int, default=None)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--config", default=None)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m hil", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    _run_parser(sub)
+    _compare_parser(sub)
+    _demo_parser(sub)
+    for verb, (_, text) in DELEGATED.items():
+        sub.add_parser(verb, help=text, add_help=False)
+    return parser
+
+
+def _delegate(verb: str, argv: list[str]) -> int:
+    module_name = DELEGATED[verb][0]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        print(f"error: 'hil {verb}' needs {module_name}, which is not installed in this checkout",
+              file=sys.stderr)
+        return 2
+    return int(module.main(argv) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in DELEGATED:
+        return _delegate(argv[0], argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.verb is None:
+        parser.print_help()
+        return 2
+
+    from firmware_py.config import ConfigError, load_config  # noqa: PLC0415  (keeps --help fast)
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    if args.verb == "run":
+        from hil.harness import run_closed_loop  # noqa: PLC0415
+        metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
+                                  args.seed, bus=args.bus, channel=args.channel,
+                                  realtime=args.realtime, settle_s=args.settle, out_dir=args.out)
+        print(json.dumps(_headline(metrics), indent=1))
+        print(f"wrote {args.out}/metrics.json, can.log, report.png")
+        return 0
+    if args.verb == "compare":
+        from hil.compare import run_comparison  # noqa: PLC0415
+        result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs, seed=args.seed)
+        print((args.out / "compare.md").read_text("utf-8"))
+        return 0 if result["complete"] else 1
+    if args.verb == "demo":
+        from hil.compare import run_demo  # noqa: PLC0415
+        result = run_demo(config, args.out, jobs=args.jobs, seed=args.seed)
+        print(result["table"])
+        return 0
+    parser.error(f"unknown verb {args.verb}")
+    return 2
+
+
+def _headline(m: dict) -> dict:
+    keys = ("controller", "track", "speed_kmh", "heave_rms", "pitch_rms", "roll_rms", "aw_seat",
+            "dtl_rms_max_kN", "lift_off", "rattlespace_max_pct", "end_stop_hits")
+    return {k: m[k] for k in keys if k in m}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
