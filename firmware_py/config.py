@@ -95,6 +95,8 @@ class ControllerConfig:
     allocation_condition_max: float = spec(1.0, 1e12)
     heave_velocity_corner_hz: float = spec(0.001, 10.0, doc="drift control of the integrated heave velocity")
     strut_velocity_filter_hz: float = spec(1.0, 50.0, doc="low-pass on the strut derivative")
+    attitude_corner_hz: float = spec(0.001, 10.0, doc="strut attitude below, integrated gyro above")
+    degraded_warp_weight: float = spec(0.0, 100.0, doc="warp row weight of the 3-corner least squares")
 
 
 @dataclass(frozen=True)
@@ -362,3 +364,23 @@ def _cross_checks(cfg: Config) -> None:
         v = getattr(d, key)
         if not d.current_A[0] <= v <= d.current_A[-1]:
             raise ConfigError(f"damper.{key}", v, f"allowed range is [{d.current_A[0]}, {d.current_A[-1]}]")
+    _check_geometry_matches_vehicle(cfg)
+
+
+# The geometry's tire contacts and the vehicle's lumped dimensions describe one body: a mismatch
+# larger than this (1 mm) means the two sections were edited apart.
+_GEOMETRY_VEHICLE_TOLERANCE_M = 1e-3
+
+
+def _check_geometry_matches_vehicle(cfg: Config) -> None:
+    if cfg.geometry is None:
+        return
+    v = cfg.vehicle
+    for axle_name, x_expected in (("front", v.cg_to_front_axle_m), ("rear", -v.cg_to_rear_axle_m)):
+        tc = getattr(cfg.geometry, axle_name).TC
+        if abs(tc[0] - x_expected) > _GEOMETRY_VEHICLE_TOLERANCE_M:
+            raise ConfigError(f"geometry.{axle_name}.TC", list(tc),
+                              f"TC x must equal the axle position {x_expected} m from [vehicle]")
+        if abs(tc[2] + v.cg_height_m) > _GEOMETRY_VEHICLE_TOLERANCE_M:
+            raise ConfigError(f"geometry.{axle_name}.TC", list(tc),
+                              f"TC z must equal -vehicle.cg_height_m = {-v.cg_height_m} m")

@@ -14,11 +14,20 @@ twist the body). Rows 2 and 3 are independent for every s (their 2x2 combination
 −1), so the matrix is singular only for degenerate geometry (zero track on an axle, or both axles
 at the same x on the centre line).
 
-The 4x4 system is inverted every cycle by Gauss-Jordan elimination with partial pivoting on
-preallocated plain-float lists; the inverse gives the exact 1-norm condition number
-``cond_1 = |A|_1 |A^-1|_1`` (SI units: rows in N and N m, arms of order 1 m, so the rows are
-naturally of similar scale). A singular matrix or ``cond_1 > allocation_condition_max`` falls back
-to the inverse of the design geometry (computed once, refused at construction if degenerate).
+The 4x4 inverse is formed every cycle in closed form (a Gauss-Jordan inversion in plain Python
+costs ~70 µs, the closed form ~5 µs; ``invert_in_place`` is kept as the general guarded solver and
+the tests check one against the other). With any right-hand side (F_h, M_p, M_r, W):
+
+    front / rear roll couple   R_f = s M_r + W,   R_r = (1 − s) M_r − W
+    axle sums                  S_f = −(M_p + α_r F_h + β_f R_f + β_r R_r) / (α_f − α_r),  S_r = F_h − S_f
+    per axle (fl, fr)          F_fl = (y_fr S_f − R_f) / (y_fr − y_fl),  F_fr = (R_f − y_fl S_f) / (y_fr − y_fl)
+
+(rear alike), with α = (x_l y_r − x_r y_l) / (y_r − y_l) the axle's x where it crosses the centre
+line and β = (x_r − x_l) / (y_r − y_l) its skew. det A ∝ (y_fr − y_fl)(y_rr − y_rl)(α_f − α_r):
+zero only for no track on an axle or no wheelbase. The inverse gives the exact 1-norm condition
+number ``cond_1 = |A|_1 |A^-1|_1`` (SI units: rows in N and N m with arms of order 1 m, naturally
+of similar scale). A vanishing denominator or ``cond_1 > allocation_condition_max`` falls back to
+the inverse of the design geometry (computed once, refused at construction if degenerate).
 
 Degraded operation (one corner lost): the remaining three forces minimise the weighted residual
 ``|W (A_J F_J − d)|²`` over the same four rows, with row weights 1, 1/L_x, 1/L_y, w_warp/L_y
@@ -26,7 +35,9 @@ Degraded operation (one corner lost): the remaining three forces minimise the we
 rows are commensurate). The lost corner's own force cannot be estimated (its strut velocity is
 unknown) and is not counted. With ``w_warp = 0`` the three rigid-body demands are met exactly by
 the three corners; ``w_warp > 0`` trades demand accuracy for less body twist. The 3x3 normal
-equations ``(A_J^T W² A_J) F_J = A_J^T W² d`` are solved with the same guarded inverse.
+equations ``(A_J^T W² A_J) F_J = A_J^T W² d`` are solved by the guarded adjugate inverse; its
+condition (that of the normal matrix, i.e. about the square of the 3-corner system's) is checked
+against the same limit, with the design-geometry operator as fallback.
 """
 from __future__ import annotations
 
@@ -81,6 +92,22 @@ def invert_in_place(a: list[list[float]], inv: list[list[float]], n: int) -> boo
     return True
 
 
+def invert_3x3(m: list[list[float]], inv: list[list[float]]) -> bool:
+    """Adjugate inverse of a 3x3 matrix; False when the determinant vanishes (relative)."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    scale = max(abs(a), abs(b), abs(c), abs(d), abs(e), abs(f), abs(g), abs(h), abs(i))
+    if not abs(det) > _SINGULAR_RELATIVE * scale * scale * scale:  # also catches NaN
+        return False
+    k = 1.0 / det
+    r0, r1, r2 = inv
+    r0[0], r0[1], r0[2] = c00 * k, (c * h - b * i) * k, (b * f - c * e) * k
+    r1[0], r1[1], r1[2] = c01 * k, (a * i - c * g) * k, (c * d - a * f) * k
+    r2[0], r2[1], r2[2] = c02 * k, (b * g - a * h) * k, (a * e - b * d) * k
+    return True
+
+
 def norm_1(m: list[list[float]], n: int) -> float:
     """Maximum absolute column sum."""
     best = 0.0
@@ -128,7 +155,6 @@ class ForceAllocator:
         self.row_weights = (1.0, 1.0 / half_wheelbase, 1.0 / half_track, degraded_warp_weight / half_track)
         self._row_weights_sq = tuple(w * w for w in self.row_weights)
         self._a = _zeros(4, 4)
-        self._work = _zeros(4, 4)
         self._inv = _zeros(4, 4)
         self._normal = _zeros(3, 3)
         self._normal_inv = _zeros(3, 3)
@@ -151,14 +177,49 @@ class ForceAllocator:
 
     # ---------------------------------------------------------------- full (four corners)
     def _invert_full(self, arm_x, arm_y, inv: list[list[float]]) -> bool:
-        a, work = self._a, self._work
-        fill_allocation_matrix(arm_x, arm_y, self.split_front, a)
-        for i in range(4):
-            work[i][:] = a[i]
-        if not invert_in_place(work, inv, 4):
+        """Closed-form inverse of the allocation matrix (module docstring) and its cond_1."""
+        s = self.split_front
+        x1, x2, x3, x4 = arm_x[0], arm_x[1], arm_x[2], arm_x[3]
+        y1, y2, y3, y4 = arm_y[0], arm_y[1], arm_y[2], arm_y[3]
+        d_front, d_rear = y2 - y1, y4 - y3
+        scale = abs(x1) + abs(x2) + abs(x3) + abs(x4) + abs(y1) + abs(y2) + abs(y3) + abs(y4)
+        tiny = scale * _SINGULAR_RELATIVE
+        if not (abs(d_front) > tiny and abs(d_rear) > tiny):  # also catches NaN
             self.condition = float("inf")
             return False
-        self.condition = norm_1(a, 4) * norm_1(inv, 4)
+        alpha_f, beta_f = (x1 * y2 - x2 * y1) / d_front, (x2 - x1) / d_front
+        alpha_r, beta_r = (x3 * y4 - x4 * y3) / d_rear, (x4 - x3) / d_rear
+        wheelbase = alpha_f - alpha_r
+        if not abs(wheelbase) > tiny:
+            self.condition = float("inf")
+            return False
+        inv_l = -1.0 / wheelbase
+        # S_f per unit (F_h, M_p, M_r, W); R_f = (0, 0, s, 1), R_r = (0, 0, 1 - s, -1).
+        sf_h, sf_p = alpha_r * inv_l, inv_l
+        sf_r = (beta_f * s + beta_r * (1.0 - s)) * inv_l
+        sf_w = (beta_f - beta_r) * inv_l
+        inv_df, inv_dr = 1.0 / d_front, 1.0 / d_rear
+        r0, r1, r2, r3 = inv
+        # F_fl = (y2 S_f - R_f) / d_front, F_fr = (R_f - y1 S_f) / d_front
+        r0[0], r0[1], r0[2], r0[3] = (y2 * sf_h * inv_df, y2 * sf_p * inv_df, (y2 * sf_r - s) * inv_df,
+                                      (y2 * sf_w - 1.0) * inv_df)
+        r1[0], r1[1], r1[2], r1[3] = (-y1 * sf_h * inv_df, -y1 * sf_p * inv_df, (s - y1 * sf_r) * inv_df,
+                                      (1.0 - y1 * sf_w) * inv_df)
+        # S_r = F_h - S_f; F_rl = (y4 S_r - R_r) / d_rear, F_rr = (R_r - y3 S_r) / d_rear
+        sr_h, sr_p, sr_r, sr_w = 1.0 - sf_h, -sf_p, -sf_r, -sf_w
+        q = 1.0 - s
+        r2[0], r2[1], r2[2], r2[3] = (y4 * sr_h * inv_dr, y4 * sr_p * inv_dr, (y4 * sr_r - q) * inv_dr,
+                                      (y4 * sr_w + 1.0) * inv_dr)
+        r3[0], r3[1], r3[2], r3[3] = (-y3 * sr_h * inv_dr, -y3 * sr_p * inv_dr, (q - y3 * sr_r) * inv_dr,
+                                      (-1.0 - y3 * sr_w) * inv_dr)
+        norm_a = max(1.0 + abs(x1) + abs(y1) * (1.0 + q), 1.0 + abs(x2) + abs(y2) * (1.0 + q),
+                     1.0 + abs(x3) + abs(y3) * (1.0 + s), 1.0 + abs(x4) + abs(y4) * (1.0 + s))
+        norm_inv = 0.0
+        for j in range(4):
+            col = abs(r0[j]) + abs(r1[j]) + abs(r2[j]) + abs(r3[j])
+            if col > norm_inv:
+                norm_inv = col
+        self.condition = norm_a * norm_inv
         return self.condition <= self.condition_max
 
     def allocate(self, arm_x, arm_y, heave_N: float, pitch_Nm: float, roll_Nm: float,
@@ -195,7 +256,7 @@ class ForceAllocator:
                 normal[p][q] = (w2[0] * a[0][jp] * a[0][jq] + w2[1] * a[1][jp] * a[1][jq]
                                 + w2[2] * a[2][jp] * a[2][jq] + w2[3] * a[3][jp] * a[3][jq])
         norm_normal = norm_1(normal, 3)
-        if not invert_in_place(normal, normal_inv, 3):
+        if not invert_3x3(normal, normal_inv):
             self.condition = float("inf")
             return False
         self.condition = norm_normal * norm_1(normal_inv, 3)

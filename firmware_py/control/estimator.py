@@ -114,16 +114,20 @@ class BodyStateEstimator:
             w0, w1, w2, w3 = wheel_travel[0], wheel_travel[1], wheel_travel[2], wheel_travel[3]
             self.pitch_strut = pitch_row[0] * w0 + pitch_row[1] * w1 + pitch_row[2] * w2 + pitch_row[3] * w3
             self.roll_strut = roll_row[0] * w0 + roll_row[1] * w1 + roll_row[2] * w2 + roll_row[3] * w3
+        inv_w = 1.0 / self._attitude_w
         if self._primed:
             sin_roll, cos_roll = math.sin(self.roll), math.cos(self.roll)
             roll_dot = p + math.tan(self.pitch) * (q * sin_roll + r * cos_roll)
             pitch_dot = q * cos_roll - r * sin_roll
+            roll = self._roll_lp.update(self.roll_strut + roll_dot * inv_w)
+            pitch = self._pitch_lp.update(self.pitch_strut + pitch_dot * inv_w)
         else:
-            roll_dot, pitch_dot = p, q
+            # Start at the strut attitude: the rate part of the filter input must not be taken
+            # for a steady state (that would be a start-up kick of p / w_a).
+            roll, pitch = self.roll_strut, self.pitch_strut
+            self._roll_lp.set_state(roll + p * inv_w, roll)
+            self._pitch_lp.set_state(pitch + q * inv_w, pitch)
             self._primed = True
-        inv_w = 1.0 / self._attitude_w
-        roll = self._roll_lp.update(self.roll_strut + roll_dot * inv_w)
-        pitch = self._pitch_lp.update(self.pitch_strut + pitch_dot * inv_w)
         self.roll, self.pitch = roll, pitch
 
         pd, qd, rd = self._dp.update(p), self._dq.update(q), self._dr.update(r)

@@ -85,6 +85,12 @@ class FirstOrderFilter:
         self.y = y
         return y
 
+    def set_state(self, x_prev: float, y: float) -> None:
+        """Start from a given previous input and output (an initial condition other than DC)."""
+        self.x_prev = x_prev
+        self.y = y
+        self.primed = True
+
     def restart(self, x: float) -> float:
         """Re-initialise on ``x`` as on a first sample (after a gap in a signal)."""
         self.primed = False

@@ -100,7 +100,7 @@ def _plot(args) -> int:
     cfg = load_config(args.config)
     rc_map = _load_map(args.map, cfg.geometry)
     data: MapData = rc_map.data
-    fig, axes = plt.subplots(2, 3, figsize=(15, 9), constrained_layout=True)
+    fig, axes = plt.subplots(2, 3, figsize=(15, 10), constrained_layout=True)
     for row, name in enumerate(AXLES):
         axle = getattr(cfg.geometry, name)
         ground_z = axle.TC[2]
@@ -139,7 +139,8 @@ def _plot(args) -> int:
         ax.grid(True, lw=0.3)
         lines = ax.get_legend_handles_labels()
         lines2 = ax2.get_legend_handles_labels()
-        ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=7, loc="upper left")
+        ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=7, ncol=2, loc="upper center",
+                  bbox_to_anchor=(0.5, -0.14))
     fig.suptitle(f"Roll-centre map, geometry {rc_map.geometry_hash[:12]}... "
                  "(dashed: free stroke; beyond it: end-stop margin)")
     fig.savefig(args.output, dpi=110)

@@ -103,8 +103,8 @@ def intersect_three_spheres(c1: Point, r1: float, c2: Point, r2: float, c3: Poin
     h2 = r1 * r1 - x * x - y * y
     if h2 < 0.0:
         if h2 < -_TANGENT_TOLERANCE * r1 * r1:
-            raise KinematicsError(f"{what}: the three spheres do not intersect "
-                                  f"(short by {math.sqrt(-h2) * 1e3:.3f} mm)")
+            raise KinematicsError(f"{what}: the three spheres do not intersect, the links cannot "
+                                  f"close the loop (imaginary height {math.sqrt(-h2) * 1e3:.3f} mm)")
         h2 = 0.0
     return _combine(c1, ex, ey, ez, (x, y, branch * math.sqrt(h2)))
 

@@ -12,8 +12,10 @@ prepared at load time; with ``out=`` a lookup allocates no containers.
 """
 from __future__ import annotations
 
+import io
 import json
 import math
+import zipfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -78,6 +80,9 @@ def sample_axle(axle: AxleGeometry, grid: np.ndarray) -> tuple[np.ndarray, np.nd
     return wheel, rc
 
 
+_FIXED_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
 @dataclass
 class MapData:
     """The arrays and metadata of a map file."""
@@ -93,8 +98,15 @@ class MapData:
             arrays[f"{axle}_wheel"] = self.wheels[axle]
             arrays[f"{axle}_rc_m"] = self.rcs[axle]
         arrays["metadata_json"] = np.array(json.dumps(self.metadata, sort_keys=True))
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+        # Written member by member with a fixed zip timestamp so the same geometry always gives
+        # a byte-identical file (np.savez stamps the current time into every member).
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+            for name in sorted(arrays):
+                member = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_ZIP_TIME)
+                member.compress_type = zipfile.ZIP_DEFLATED
+                buffer = io.BytesIO()
+                np.lib.format.write_array(buffer, np.asanyarray(arrays[name]), allow_pickle=False)
+                archive.writestr(member, buffer.getvalue())
 
     @classmethod
     def load(cls, path: str | Path) -> "MapData":
@@ -195,7 +207,10 @@ class RollCentreMap:
 
     def lookup(self, defl_fl: float, defl_fr: float, defl_rl: float, defl_rr: float,
                out: MapLookup | None = None) -> MapLookup:
-        """Interpolate everything for four strut deflections (m, compression +)."""
+        """Interpolate everything for four strut deflections (m, compression +).
+
+        A deflection outside the grid (or NaN) is clamped to the grid edge and clears
+        ``in_range``; the runtime treats that as FaultKinematics."""
         res = MapLookup() if out is None else out
         ok_front = _lookup_axle(self._front, defl_fl, defl_fr, res.rc_front, res.tc[0], res.tc[1],
                                 res.wheel_travel_m, res.motion_ratio, 0)
@@ -244,18 +259,18 @@ def _lookup_axle(t: _AxleTable, d_left: float, d_right: float, rc: list, tc_left
     a = w[b + 4]; ratio[k + 1] = a + fr * (w[c + 4] - a)
 
     n = t.n
-    i00 = i * n + j
+    i00 = i * n + j     # node (i, j); i + 1 is the next left node (stride n), j + 1 the next right
     i10 = i00 + n
     g = fl * fr
     tbl = t.rc_x
-    a, b_, c_, d = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
-    rc[0] = a + fl * (b_ - a) + fr * (c_ - a) + g * (d - b_ - c_ + a)
+    r00, r10, r01, r11 = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
+    rc[0] = r00 + fl * (r10 - r00) + fr * (r01 - r00) + g * (r11 - r10 - r01 + r00)
     tbl = t.rc_y
-    a, b_, c_, d = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
-    rc[1] = a + fl * (b_ - a) + fr * (c_ - a) + g * (d - b_ - c_ + a)
+    r00, r10, r01, r11 = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
+    rc[1] = r00 + fl * (r10 - r00) + fr * (r01 - r00) + g * (r11 - r10 - r01 + r00)
     tbl = t.rc_z
-    a, b_, c_, d = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
-    rc[2] = a + fl * (b_ - a) + fr * (c_ - a) + g * (d - b_ - c_ + a)
+    r00, r10, r01, r11 = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
+    rc[2] = r00 + fl * (r10 - r00) + fr * (r01 - r00) + g * (r11 - r10 - r01 + r00)
     return ok
 
 

@@ -1,0 +1,683 @@
+"""``python -m firmware_py replay IN -o OUT``: a recorded CAN log through the controller, offline.
+
+The controller is the live one (``ControllerCore``) driven by the ``FrameTrigger``: its clock is
+the log's timestamps, one cycle every ``runtime.period_s`` of log time (T_k = k * period), and
+every received frame is handed over in log order, so it makes exactly the decisions the runtime
+made (or would make) on the same frames. Frames the controller sends itself (DAMPER_CMD,
+SUSP_STATUS) that a recorded log contains are not inputs: they are counted and skipped.
+
+OUT receives what the controller sends (DAMPER_CMD then SUSP_STATUS each cycle, E2E-protected),
+stamped with the cycle's log time, written by python-can's writer for OUT's extension. The output
+is byte-identical across runs for the same IN and configuration: the only wall-clock value
+python-can writes (the ASC ``date`` header) is replaced by the log's first cycle time.
+
+Reading is streamed (constant memory) and tolerant, per format:
+
+- candump ``.log`` and ``.asc`` (text; also ``.log.gz``/``.asc.gz``): python-can's own reader runs
+  on a line source that counts lines; a line the reader cannot parse is reported with its line
+  number and skipped, and the same reader goes on with the next line (for ASC its header state,
+  number base and trigger-block start time, is kept). Lines that are not frames (comments,
+  statistics, unknown events) are ignored by python-can, not reported. ASC is read with absolute
+  timestamps (the trigger block's start time + relative time), so a candump log converted to ASC
+  keeps its cycle grid.
+- ``.blf``: the file's objects are walked here with python-can's parser for each log container;
+  a damaged container (bad zlib data) or object (bad signature, truncated) is reported with its
+  file offset and the number of frames read so far, and reading resumes at the next ``LOBJ``
+  signature. A damaged file header is fatal (no start time, no container layout).
+- other python-can formats (``.csv``, ``.trc``, ``.mf4``, ``.db``): read with ``can.LogReader``;
+  python-can cannot resume these after an error, so the first error is reported with the record
+  index and the replay ends there with what was read.
+
+Timestamps that go backwards (a merged or edited log) are reported and clamped to the previous
+timestamp, as python-can's writers do: the live runtime never sees time run backwards.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import datetime
+import gzip
+import io
+import json
+import math
+import os
+import struct
+import sys
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import can
+from can.io.blf import (BLFParseError, LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION,
+                        OBJ_HEADER_BASE_STRUCT, ZLIB_DEFLATE)
+
+from firmware_py.codec import FrameDecoder, load_database, sent_frame_ids
+from firmware_py.types import ControllerState, ControlMode
+
+PROGRESS_EVERY_FRAMES = 4096
+MALFORMED_SHOWN = 20
+
+
+# ------------------------------------------------------------------------------------------
+# Tolerant, streamed reading
+# ------------------------------------------------------------------------------------------
+@dataclass
+class Malformed:
+    position: str     # "line 17", "BLF offset 123456 (after frame 42)", "record 9"
+    reason: str
+    text: str = ""
+
+
+@dataclass
+class ReadReport:
+    malformed: list[Malformed] = field(default_factory=list)
+    malformed_count: int = 0
+    stopped_early: bool = False   # a format python-can cannot resume
+    bytes_read: int = 0
+
+    def add(self, position: str, reason: str, text: str = "") -> None:
+        self.malformed_count += 1
+        # keep the first ones for the report; the count says how many there were
+        if len(self.malformed) < 1000:
+            self.malformed.append(Malformed(position, reason, text[:200]))
+
+
+class _LineSource:
+    """A text-file stand-in for python-can's text readers that counts lines and bytes.
+
+    It hands out one persistent line iterator, so a reader whose generator died on a bad line
+    can be iterated again and continues after that line.
+    """
+
+    def __init__(self, binary_file, report: ReadReport):
+        self._file = binary_file
+        self._report = report
+        self.line_no = 0
+        self.last_line = ""
+        self._lines = self._iterate()
+
+    def _iterate(self) -> Iterator[str]:
+        report = self._report
+        for raw in self._file:
+            self.line_no += 1
+            report.bytes_read += len(raw)
+            line = raw.decode("utf-8", "replace")
+            self.last_line = line
+            yield line
+
+    def __iter__(self) -> Iterator[str]:
+        return self._lines
+
+    def __bool__(self) -> bool:  # python-can's ASCReader refuses a falsy file
+        return True
+
+    def close(self) -> None:
+        self._file.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+
+def _open_binary(path: Path):
+    if path.suffix.lower() == ".gz":
+        return gzip.open(path, "rb")
+    return open(path, "rb", buffering=1 << 20)
+
+
+def _format_suffix(path: Path) -> str:
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz" and len(suffixes) >= 2:
+        return suffixes[-2]
+    return suffixes[-1] if suffixes else ""
+
+
+def _read_text(path: Path, kind: str, report: ReadReport) -> Iterator[can.Message]:
+    source = _LineSource(_open_binary(path), report)
+    if kind == ".log":
+        reader = can.CanutilsLogReader(source)
+    else:
+        reader = can.ASCReader(source, relative_timestamp=False)
+    while True:
+        try:
+            for msg in reader:
+                yield msg
+            return
+        except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's
+            report.add(f"line {source.line_no}", f"{type(exc).__name__}: {exc}",
+                       source.last_line.strip())
+            if kind == ".asc":
+                # The next iteration must not parse a header again: keep base and start time.
+                reader._extract_header = lambda: None  # noqa: SLF001
+        if source.closed:
+            return
+
+
+class _ResilientBLF:
+    """Walks a BLF file's objects; python-can's parser decodes each log container."""
+
+    def __init__(self, path: Path, report: ReadReport):
+        self.report = report
+        self.reader = can.BLFReader(str(path))  # parses (and validates) the file header
+        self.file = self.reader.file
+        self.frames = 0
+
+    def _resync(self, start: int) -> bool:
+        """Seek to the next b'LOBJ' at or after file offset ``start``; False at EOF."""
+        self.file.seek(start)
+        carry = b""
+        offset = start
+        while True:
+            chunk = self.file.read(1 << 16)
+            if not chunk:
+                return False
+            data = carry + chunk
+            found = data.find(b"LOBJ")
+            if found >= 0:
+                self.file.seek(offset - len(carry) + found)
+                return True
+            carry = data[-3:]
+            offset += len(chunk)
+
+    def __iter__(self) -> Iterator[can.Message]:
+        f = self.file
+        base_size = OBJ_HEADER_BASE_STRUCT.size
+        reader = self.reader
+        try:
+            while True:
+                object_start = f.tell()
+                header = f.read(base_size)
+                if not header:
+                    return
+                self.report.bytes_read = object_start + len(header)
+                if len(header) < base_size:
+                    self.report.add(f"BLF offset {object_start} (after frame {self.frames})",
+                                    "truncated object header at end of file")
+                    return
+                signature, _, _, obj_size, obj_type = OBJ_HEADER_BASE_STRUCT.unpack(header)
+                if signature != b"LOBJ" or obj_size < base_size:
+                    self.report.add(f"BLF offset {object_start} (after frame {self.frames})",
+                                    "corrupt object header; skipped to the next object")
+                    if not self._resync(object_start + 1):
+                        return
+                    continue
+                body = f.read(obj_size - base_size)
+                f.read(obj_size % 4)
+                truncated = len(body) < obj_size - base_size
+                if obj_type != LOG_CONTAINER:
+                    if truncated:
+                        self.report.add(f"BLF offset {object_start} (after frame {self.frames})",
+                                        "truncated object at end of file")
+                    continue
+                yield from self._container(body, object_start, truncated)
+        finally:
+            reader.stop()
+
+    def _container(self, body: bytes, offset: int, truncated: bool) -> Iterator[can.Message]:
+        where = f"BLF offset {offset} (after frame {self.frames})"
+        if len(body) < LOG_CONTAINER_STRUCT.size:
+            self.report.add(where, "truncated log container")
+            return
+        method, _ = LOG_CONTAINER_STRUCT.unpack_from(body)
+        payload = body[LOG_CONTAINER_STRUCT.size:]
+        if method == NO_COMPRESSION:
+            data = payload
+        elif method == ZLIB_DEFLATE:
+            try:
+                # a decompressobj returns what it can of a truncated stream
+                data = zlib.decompressobj().decompress(payload)
+            except zlib.error as exc:
+                self.report.add(where, f"log container not decompressible ({exc}); skipped")
+                self.reader._tail = b""  # noqa: SLF001 - the split object is lost with it
+                return
+        else:
+            self.report.add(where, f"unknown container compression {method}; skipped")
+            return
+        if truncated:
+            self.report.add(where, "log container truncated at end of file; frames up to the cut kept")
+        yield from self._parse(data, where)
+
+    def _parse(self, data: bytes, where: str) -> Iterator[can.Message]:
+        reader = self.reader
+        buffer = reader._tail + data if reader._tail else data  # noqa: SLF001
+        start = 0
+        while True:
+            view = buffer[start:] if start else buffer
+            try:
+                for msg in reader._parse_data(view):  # noqa: SLF001
+                    self.frames += 1
+                    yield msg
+                break
+            except struct.error:
+                break  # the rest of an object continues in the next container (python-can too)
+            except BLFParseError as exc:
+                bad = start + reader._pos  # noqa: SLF001
+                self.report.add(f"{where}, object at container byte {bad}",
+                                f"corrupt object ({exc or 'bad signature'}); skipped to the next object")
+                nxt = buffer.find(b"LOBJ", bad + 1)
+                if nxt < 0:
+                    reader._tail = b""  # noqa: SLF001
+                    return
+                start = nxt
+        reader._tail = buffer[start + reader._pos:]  # noqa: SLF001
+
+
+def _read_generic(path: Path, report: ReadReport) -> Iterator[can.Message]:
+    index = 0
+    reader = can.LogReader(str(path))
+    try:
+        for msg in reader:
+            index += 1
+            yield msg
+    except Exception as exc:  # noqa: BLE001
+        report.add(f"record {index + 1}", f"{type(exc).__name__}: {exc}; python-can cannot "
+                   "resume this format, the rest of the log is not read")
+        report.stopped_early = True
+    finally:
+        reader.stop()
+
+
+def read_log(path: str | os.PathLike, report: ReadReport | None = None) -> Iterator[can.Message]:
+    """Messages of any python-can log, streamed; malformed input goes to ``report``."""
+    path = Path(path)
+    report = report if report is not None else ReadReport()
+    kind = _format_suffix(path)
+    if kind in (".log", ".asc"):
+        return _read_text(path, kind, report)
+    if kind == ".blf" and path.suffix.lower() == ".blf":
+        return iter(_ResilientBLF(path, report))
+    return _read_generic(path, report)
+
+
+# ------------------------------------------------------------------------------------------
+# Deterministic writers
+# ------------------------------------------------------------------------------------------
+class DeterministicASCWriter(can.ASCWriter):
+    """python-can's ASC writer whose ``date`` header is the log's start time, not the wall
+    clock, and whose trigger block starts on the first timestamp truncated to a millisecond
+    (the header's resolution), so reading it back with absolute timestamps restores every
+    timestamp to the microsecond."""
+
+    def __init__(self, file, start_timestamp: float, **kwargs: Any):
+        self._start_ms = math.floor(start_timestamp * 1000.0) / 1000.0
+        self._header_date = datetime.datetime.fromtimestamp(self._start_ms)
+        super().__init__(file, **kwargs)
+
+    def _format_header_datetime(self, dt: datetime.datetime) -> str:
+        # python-can calls this for the 'date' line (with now()) and the trigger block (with
+        # the first timestamp): both are the log start here.
+        return super()._format_header_datetime(self._header_date)
+
+    def log_event(self, message: str, timestamp: float | None = None) -> None:
+        if not self.header_written:
+            self.header_written = True
+            self.started = self.last_timestamp = self._start_ms
+            self.file.write(f"Begin Triggerblock {self._format_header_datetime(self._header_date)}\n")
+            super().log_event("Start of measurement", self._start_ms)
+        super().log_event(message, timestamp)
+
+
+def open_writer(path: str | os.PathLike, start_timestamp: float, **kwargs: Any) -> can.Listener:
+    """python-can's writer for the suffix of ``path``; ASC gets the deterministic header."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if _format_suffix(path) == ".asc" and path.suffix.lower() == ".asc":
+        return DeterministicASCWriter(str(path), start_timestamp, **kwargs)
+    return can.Logger(str(path), **kwargs)
+
+
+# ------------------------------------------------------------------------------------------
+# Replay
+# ------------------------------------------------------------------------------------------
+@dataclass
+class ReplayResult:
+    frames_read: collections.Counter = field(default_factory=collections.Counter)  # ID -> frames
+    own_frames_skipped: collections.Counter = field(default_factory=collections.Counter)
+    error_frames: int = 0
+    remote_frames: int = 0
+    extended_frames: int = 0
+    backwards_timestamps: int = 0
+    frames_written: int = 0
+    cycles: int = 0
+    first_timestamp: float | None = None
+    last_timestamp: float | None = None
+    status_flag_cycles: collections.Counter = field(default_factory=collections.Counter)
+    wall_time_s: float = 0.0
+    read: ReadReport = field(default_factory=ReadReport)
+    core: Any = None
+
+    @property
+    def frames_total(self) -> int:
+        return (sum(self.frames_read.values()) + sum(self.own_frames_skipped.values())
+                + self.error_frames + self.remote_frames + self.extended_frames)
+
+
+def _progress_bar(path: Path, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm  # noqa: PLC0415 - only for terminals
+
+    total = path.stat().st_size if path.suffix.lower() != ".gz" else None
+    return tqdm(total=total, unit="B", unit_scale=True, desc=f"replay {path.name}",
+                file=sys.stderr, dynamic_ncols=True)
+
+
+def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, config,
+           mode: ControlMode | None = None, *, progress: bool = False,
+           core_factory: Callable | None = None) -> ReplayResult:
+    """Replay ``in_path`` through a fresh controller; write its frames to ``out_path``
+    (None: do not write). Returns counts, the core (state, transitions, stats) and timing."""
+    from firmware_py.runtime import ControllerCore  # noqa: PLC0415
+    from firmware_py.scheduler import FrameTrigger  # noqa: PLC0415
+
+    in_path = Path(in_path)
+    result = ReplayResult()
+    core = (core_factory or ControllerCore)(config, mode)
+    result.core = core
+    trigger = FrameTrigger(core, config.runtime.period_s)
+    own_ids = sent_frame_ids(core.db)
+    messages = read_log(in_path, result.read)
+    bar = _progress_bar(in_path, progress)
+    writer = None
+    make_message = can.Message
+    frames_read = result.frames_read
+    flag_cycles = result.status_flag_cycles
+    last_t = -math.inf
+    n = 0
+    wall = time.perf_counter()
+    try:
+        for msg in messages:
+            n += 1
+            if bar is not None and n % PROGRESS_EVERY_FRAMES == 0:
+                bar.update(result.read.bytes_read - bar.n)
+            if msg.is_error_frame:
+                result.error_frames += 1
+            elif msg.is_remote_frame:
+                result.remote_frames += 1
+            elif msg.is_extended_id:
+                result.extended_frames += 1
+            else:
+                frame_id = msg.arbitration_id
+                if frame_id in own_ids:
+                    # not an input; its time stamp (cycle time or reception) is not checked
+                    result.own_frames_skipped[frame_id] += 1
+                    continue
+                frames_read[frame_id] += 1
+            t = msg.timestamp
+            if t < last_t:
+                result.backwards_timestamps += 1
+                if result.backwards_timestamps <= MALFORMED_SHOWN:
+                    result.read.add(f"frame {n}", f"timestamp {t:.6f} before the previous "
+                                    f"{last_t:.6f}; clamped")
+                t = last_t
+            last_t = t
+            if result.first_timestamp is None:
+                result.first_timestamp = t
+            cycles = trigger.feed(msg.arbitration_id, msg.data or b"", t,
+                                  is_extended=msg.is_extended_id,
+                                  is_error_frame=msg.is_error_frame,
+                                  is_remote=msg.is_remote_frame)
+            if not cycles:
+                continue
+            if writer is None and out_path is not None:
+                writer = open_writer(out_path, cycles[0][0])
+            for t_cycle, frames in cycles:
+                flag_cycles[int(core.faults)] += 1
+                if writer is not None:
+                    for frame_id, data in frames:
+                        writer.on_message_received(make_message(
+                            timestamp=t_cycle, arbitration_id=frame_id, data=data,
+                            is_extended_id=False, is_rx=False, check=False))
+                result.frames_written += len(frames)
+            result.cycles += len(cycles)
+    finally:
+        result.last_timestamp = last_t if last_t > -math.inf else None
+        if writer is None and out_path is not None:
+            # an empty log still gives an (empty) output, so scripts find the file they asked for
+            writer = open_writer(out_path, result.first_timestamp or 0.0)
+        if writer is not None:
+            writer.stop()
+        if bar is not None:
+            bar.update(result.read.bytes_read - bar.n)
+            bar.close()
+        result.wall_time_s = time.perf_counter() - wall
+    return result
+
+
+# ------------------------------------------------------------------------------------------
+# Summary
+# ------------------------------------------------------------------------------------------
+def _hex_counter(counter) -> dict[str, int]:
+    return {f"0x{k:03X}": v for k, v in sorted(counter.items())}
+
+
+def summary(result: ReplayResult, in_path: str | os.PathLike, out_path) -> dict:
+    """The ``--json`` object."""
+    from firmware_py.runtime import STATUS_FAULT_SIGNALS, Fault  # noqa: PLC0415
+
+    core = result.core
+    stats = core.stats
+    flag_cycles: dict[str, int] = collections.Counter()
+    for value, count in result.status_flag_cycles.items():
+        for bit in Fault:
+            if value & bit:
+                flag_cycles[bit.name] += count
+    total_cycles = max(1, result.cycles)
+    duration = ((result.last_timestamp - result.first_timestamp)
+                if result.first_timestamp is not None and result.last_timestamp is not None else 0.0)
+    frames = result.frames_total
+    e2e = {f"0x{k:03X}": {name: getattr(c, name) for name in
+                          ("ok", "repeated", "wrong_sequence", "lost", "wrong_crc", "wrong_length")}
+           for k, c in sorted(stats.e2e.items())}
+    return {
+        "input": str(in_path),
+        "output": str(out_path) if out_path is not None else None,
+        "frames": {
+            "total": frames,
+            "received_by_id": _hex_counter(result.frames_read),
+            "unknown_ids": _hex_counter(stats.ignored_ids),
+            "unknown_id_frames": sum(stats.ignored_ids.values()),
+            "own_frames_skipped": _hex_counter(result.own_frames_skipped),
+            "error_frames": result.error_frames,
+            "remote_frames": result.remote_frames,
+            "extended_frames": result.extended_frames,
+            "written": result.frames_written,
+        },
+        "malformed": {
+            "count": result.read.malformed_count,
+            "stopped_early": result.read.stopped_early,
+            "first": [{"position": m.position, "reason": m.reason, "text": m.text}
+                      for m in result.read.malformed[:MALFORMED_SHOWN]],
+            "backwards_timestamps": result.backwards_timestamps,
+        },
+        "log_time": {"first_s": result.first_timestamp, "last_s": result.last_timestamp,
+                     "duration_s": duration},
+        "cycles": result.cycles,
+        "faults": {
+            "status_flag_cycles": dict(sorted(flag_cycles.items())),
+            "e2e": e2e,
+            "timeouts": _hex_counter(stats.timeouts),
+            "plausibility": dict(sorted(stats.plausibility.items())),
+            "plausibility_by_signal": {f"{s}:{k}": v for (s, k), v in
+                                       sorted(stats.plausibility_by_signal.items())},
+            "bus_errors": dict(stats.bus_errors),
+            "overruns": stats.overruns,
+            "mode_req_invalid": stats.mode_req_invalid,
+            "mode_req_lost": stats.mode_req_lost,
+            "control_law_errors": stats.law_errors,
+        },
+        "state_share": {state.name: stats.state_cycles.get(state, 0) / total_cycles
+                        for state in ControllerState},
+        "final": {"state": core.state.name, "active_mode": core.active_mode.cli_name},
+        "transitions": [{"t_s": tr.t_s, "from": tr.from_state.name, "to": tr.to_state.name,
+                         "cause": tr.cause} for tr in core.transitions],
+        "performance": {
+            "wall_time_s": result.wall_time_s,
+            "frames_per_s": frames / result.wall_time_s if result.wall_time_s > 0 else None,
+            "realtime_factor": duration / result.wall_time_s if result.wall_time_s > 0 else None,
+        },
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# Compare
+# ------------------------------------------------------------------------------------------
+@dataclass
+class Difference:
+    index: int
+    time_s: float | None
+    frame: str
+    signal: str
+    out_value: Any
+    ref_value: Any
+
+
+def signal_tolerances(db=None) -> dict[tuple[int, str], float]:
+    """Half an LSB of every signal's DBC scaling: the tolerance of ``--compare``."""
+    db = db or load_database()
+    return {(m.frame_id, s.name): 0.5 * abs(s.scale) for m in db.messages for s in m.signals}
+
+
+def compare_logs(out_path, ref_path, *, time_tolerance_s: float = 1e-6,
+                 max_differences: int = 10) -> tuple[int, int, list[Difference]]:
+    """(frames in OUT, frames in REF, first differences). Frames must match one to one in
+    order and ID; signals within half an LSB; times within ``time_tolerance_s``."""
+    db = load_database()
+    decoder = FrameDecoder(db)
+    tolerance = signal_tolerances(db)
+    diffs: list[Difference] = []
+    n_out = n_ref = 0
+    out_iter = read_log(out_path)
+    ref_iter = read_log(ref_path)
+    sentinel = object()
+    index = 0
+    while True:
+        a = next(out_iter, sentinel)
+        b = next(ref_iter, sentinel)
+        if a is sentinel and b is sentinel:
+            break
+        index += 1
+        if a is not sentinel:
+            n_out += 1
+        if b is not sentinel:
+            n_ref += 1
+        if len(diffs) >= max_differences:
+            continue  # keep counting frames for the totals
+        if a is sentinel or b is sentinel:
+            present = b if a is sentinel else a
+            diffs.append(Difference(index, present.timestamp, _frame_name(decoder, present),
+                                    "<frame>", "missing" if a is sentinel else "present",
+                                    "present" if a is sentinel else "missing"))
+            continue
+        diffs.extend(_compare_frames(index, a, b, decoder, tolerance, time_tolerance_s))
+    return n_out, n_ref, diffs[:max_differences]
+
+
+def _frame_name(decoder: FrameDecoder, msg: can.Message) -> str:
+    m = decoder.message(msg.arbitration_id)
+    return f"0x{msg.arbitration_id:03X} {m.name}" if m else f"0x{msg.arbitration_id:03X}"
+
+
+def _compare_frames(index, a, b, decoder, tolerance, time_tolerance_s) -> list[Difference]:
+    name = _frame_name(decoder, a)
+    if a.arbitration_id != b.arbitration_id:
+        return [Difference(index, a.timestamp, name, "<id>", f"0x{a.arbitration_id:03X}",
+                           f"0x{b.arbitration_id:03X}")]
+    out: list[Difference] = []
+    if abs(a.timestamp - b.timestamp) > time_tolerance_s:
+        out.append(Difference(index, a.timestamp, name, "<time>", f"{a.timestamp:.6f}",
+                              f"{b.timestamp:.6f}"))
+    data_a, data_b = bytes(a.data), bytes(b.data)
+    if len(data_a) != len(data_b):
+        out.append(Difference(index, a.timestamp, name, "<length>", len(data_a), len(data_b)))
+        return out
+    values_a = decoder.decode(a.arbitration_id, data_a) if decoder.message(a.arbitration_id) else None
+    if values_a is None:
+        if data_a != data_b:
+            out.append(Difference(index, a.timestamp, name, "<data>", data_a.hex(), data_b.hex()))
+        return out
+    values_b = decoder.decode(b.arbitration_id, data_b)
+    for signal, va in values_a.items():
+        vb = values_b[signal]
+        if abs(float(va) - float(vb)) > tolerance[(a.arbitration_id, signal)]:
+            out.append(Difference(index, a.timestamp, name, signal, va, vb))
+    return out
+
+
+def format_differences(n_out: int, n_ref: int, diffs: list[Difference], out_path, ref_path) -> str:
+    lines = [f"compare {out_path} ({n_out} frames) with {ref_path} ({n_ref} frames): "
+             + ("identical within tolerance" if not diffs and n_out == n_ref else "DIFFERENT")]
+    if n_out != n_ref:
+        lines.append(f"  frame count differs: {n_out} vs {n_ref}")
+    if diffs:
+        lines.append("  first differences (tolerance: half an LSB of the DBC scaling):")
+        lines.append(f"  {'#':>7}  {'time [s]':>18}  {'frame':<18} {'signal':<20} {'out':>14} {'ref':>14}")
+        for d in diffs:
+            t = f"{d.time_s:.6f}" if d.time_s is not None else "—"
+            lines.append(f"  {d.index:>7}  {t:>18}  {d.frame:<18} {d.signal:<20} "
+                         f"{d.out_value!s:>14} {d.ref_value!s:>14}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------
+# CLI
+# ------------------------------------------------------------------------------------------
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m firmware_py replay",
+        description="Replay a recorded CAN log through the controller (log time, 100 Hz cycles).")
+    parser.add_argument("input", help="CAN log (candump -L .log, .asc, .blf, ... ; .gz for text)")
+    parser.add_argument("-o", "--output", required=True,
+                        help="frames the controller sends, format from the extension")
+    parser.add_argument("--config", help="configuration file (merged over the defaults)")
+    parser.add_argument("--mode", choices=("sky-cg", "sky-ra", "safe"),
+                        help="mode until the log's first ModeReq (default: controller.default_mode)")
+    parser.add_argument("--compare", metavar="REF",
+                        help="compare OUTPUT with a reference output; exit 1 when they differ")
+    parser.add_argument("--time-tolerance", type=float, default=1e-6,
+                        help="allowed timestamp difference for --compare (s, default 1e-6)")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from firmware_py.config import load_config  # noqa: PLC0415
+
+    args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    config = load_config(args.config)
+    mode = ControlMode.from_cli(args.mode) if args.mode else None
+    in_path = Path(args.input)
+    if not in_path.is_file():
+        print(f"error: {in_path}: no such file", file=sys.stderr)
+        return 2
+    try:
+        result = replay(in_path, args.output, config, mode, progress=sys.stderr.isatty())
+    except (BLFParseError, ValueError, OSError) as exc:
+        # unreadable as a whole (unknown format, broken BLF file header, I/O error)
+        print(f"error: {in_path}: {exc}", file=sys.stderr)
+        return 2
+    for m in result.read.malformed[:MALFORMED_SHOWN]:
+        print(f"warning: {in_path}: {m.position}: {m.reason}"
+              + (f": {m.text!r}" if m.text else ""), file=sys.stderr)
+    if result.read.malformed_count > MALFORMED_SHOWN:
+        print(f"warning: {in_path}: {result.read.malformed_count - MALFORMED_SHOWN} more malformed "
+              "records", file=sys.stderr)
+    info = summary(result, in_path, args.output)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        perf = info["performance"]
+        print(f"{in_path}: {info['frames']['total']} frames, {result.cycles} cycles, "
+              f"{result.frames_written} frames written to {args.output}; final state "
+              f"{info['final']['state']}; {len(info['transitions'])} transitions; "
+              f"{perf['frames_per_s'] or 0:.0f} frames/s", file=sys.stderr)
+    if args.compare:
+        n_out, n_ref, diffs = compare_logs(args.output, args.compare,
+                                           time_tolerance_s=args.time_tolerance)
+        print(format_differences(n_out, n_ref, diffs, args.output, args.compare),
+              file=sys.stderr if args.json else sys.stdout)
+        if diffs or n_out != n_ref:
+            return 1
+    return 0

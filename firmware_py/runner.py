@@ -1,0 +1,445 @@
+"""``python -m firmware_py run``: the controller on a CAN bus at 100 Hz.
+
+    python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
+        [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|frame] [--duration S]
+        [--log FILE] [--listen-only] [--scenario demo]
+
+- ``--trigger clock`` (default): real-time rate keeper; frames are stamped with the monotonic
+  clock when the receive thread gets them, cycles run on absolute deadlines.
+- ``--trigger frame``: cycles follow the frames' own (bus) timestamps, as in a lockstep
+  simulation; while the bus is silent the grid is advanced to the wall clock minus one period,
+  so timeouts are still detected.
+- ``--listen-only`` (shadow mode): everything is received and computed, nothing is sent; the
+  would-be commands go to the log (DEBUG every cycle, INFO once per second).
+- ``--log FILE``: every received frame (through a ``can.Notifier`` listener, so the reader never
+  waits for the disk) and every sent frame (written explicitly: buses do not echo own frames),
+  in the format ``can.Logger`` picks from the extension (.log candump, .asc, .blf, ...).
+  ``logging.rotate_max_bytes`` > 0 rotates it (``rotate_count`` files kept, gzip if
+  ``compress_rotated``).
+- ``--scenario demo``: a second bus on the same channel plays plausible sensor frames at their
+  cycle times, with a 150 ms sensor dropout at 0.6 s so the controller visibly goes SAFE and
+  recovers after the debounce.
+- SIGINT/SIGTERM: the fail-safe command is sent once more, the log flushed, the bus closed, exit 0.
+- A broken configuration or an unusable bus: one error line, non-zero exit.
+"""
+from __future__ import annotations
+
+import argparse
+import gzip
+import logging
+import math
+import os
+import queue
+import shutil
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from firmware_py.bus import (BusOpenError, drop_delta, open_bus, read_drop_counters,
+                             resolve_bus_spec, set_receive_buffer)
+from firmware_py.codec import FrameEncoder, load_database
+from firmware_py.config import load_config
+from firmware_py.runtime import ControllerCore
+from firmware_py.scheduler import ClockTrigger, FrameTrigger, apply_realtime
+from firmware_py.types import ControllerState, ControlMode
+
+log = logging.getLogger("firmware_py.runner")
+
+EXIT_BUS_ERROR = 3
+SCENARIOS = ("demo",)
+
+
+# ------------------------------------------------------------------------------------------------
+# logging
+# ------------------------------------------------------------------------------------------------
+class FieldsFormatter(logging.Formatter):
+    """``time level logger message | key=value ...`` with the structured ``fields`` extra."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        fields = getattr(record, "fields", None)
+        if fields:
+            text += " | " + " ".join(f"{k}={v!r}" if isinstance(v, str) else f"{k}={v}"
+                                     for k, v in fields.items())
+        return text
+
+
+def setup_logging(verbose: int) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(FieldsFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("firmware_py")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose >= 0 else logging.WARNING)
+    root.propagate = False
+
+
+# ------------------------------------------------------------------------------------------------
+# frame log
+# ------------------------------------------------------------------------------------------------
+def _gzip_rotator(source: str, dest: str) -> None:
+    with open(source, "rb") as src, gzip.open(dest + ".gz", "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    os.remove(source)
+
+
+class FrameLog(can.Listener):
+    """Thread-safe frame log: the Notifier thread writes received frames, the cycle sent ones."""
+
+    def __init__(self, path: str, logging_cfg):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._stopped = False
+        try:
+            if logging_cfg.rotate_max_bytes > 0:
+                writer = can.SizedRotatingLogger(str(self.path), max_bytes=logging_cfg.rotate_max_bytes)
+                if logging_cfg.compress_rotated:
+                    writer.rotator = _gzip_rotator
+                self._keep = logging_cfg.rotate_count
+            else:
+                writer = can.Logger(str(self.path))
+                self._keep = None
+        except (OSError, ValueError) as exc:
+            raise BusOpenError(f"cannot write frame log {path}: {exc}") from None
+        self._writer = writer
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            if self._stopped:
+                return
+            rollovers = getattr(self._writer, "rollover_count", None)
+            self._writer.on_message_received(msg)
+            if self._keep is not None and getattr(self._writer, "rollover_count", None) != rollovers:
+                self._prune()
+
+    def _prune(self) -> None:
+        stem = self.path.stem.split(".")[0]
+        rotated = sorted(p for p in self.path.parent.glob(f"{stem}_*") if p != self.path)
+        for old in rotated[:-self._keep]:
+            old.unlink(missing_ok=True)
+
+    def stop(self) -> None:
+        with self._lock:
+            if not self._stopped:
+                self._stopped = True
+                self._writer.stop()
+
+
+class ReceiveQueue(can.Listener):
+    """Hands received frames to the control loop, stamped in the receiving thread."""
+
+    def __init__(self, stamp):
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._stamp = stamp
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.queue.put((self._stamp(msg), msg))
+
+    def on_error(self, exc: Exception) -> None:
+        self.queue.put((None, exc))
+
+
+# ------------------------------------------------------------------------------------------------
+# demo scenario
+# ------------------------------------------------------------------------------------------------
+class DemoScenario(threading.Thread):
+    """Plausible sensor frames on a second bus at their DBC cycle times, with one dropout.
+
+    Body heave/pitch/roll motion of a vehicle driving over gentle undulations: struts +-15 mm at
+    1.2...1.9 Hz with 0.1 mm noise, specific force around +9.81 m/s^2, rates of a few 0.01 rad/s.
+    Every frame stops for ``dropout_s`` at ``dropout_at_s``: the controller goes SAFE and comes
+    back after the recovery debounce. ModeReq repeats ``mode`` every 100 ms.
+    """
+
+    def __init__(self, bus: can.BusABC, mode: ControlMode, *, seed: int = 1, period_s: float = 0.01,
+                 dropout_at_s: float = 0.6, dropout_s: float = 0.15):
+        super().__init__(name="demo-scenario", daemon=True)
+        self.bus = bus
+        self.mode = mode
+        self.period_s = period_s
+        self.dropout = (dropout_at_s, dropout_at_s + dropout_s)
+        self.rng = np.random.default_rng(seed)
+        self.encoder = FrameEncoder()
+        self.sent = 0
+        self.stop_event = threading.Event()
+        self.error: Exception | None = None
+
+    def frames_at(self, k: int) -> list[tuple[str, dict]]:
+        t = k * self.period_s
+        noise = self.rng.normal(0.0, 1.0, 10)
+        heave = 12.0 * math.sin(2 * math.pi * 1.2 * t)
+        pitch = 6.0 * math.sin(2 * math.pi * 1.9 * t + 0.7)
+        roll = 5.0 * math.sin(2 * math.pi * 1.5 * t + 1.3)
+        struts = [heave + pitch + roll, heave + pitch - roll, heave - pitch + roll, heave - pitch - roll]
+        names = ("StrutDefl_FL", "StrutDefl_FR", "StrutDefl_RL", "StrutDefl_RR")
+        out = [("STRUT_POS", {n: round(v + 0.1 * noise[i], 1) for i, (n, v) in enumerate(zip(names, struts))}),
+               ("IMU_ACCEL", {"AccelX": 0.05 * noise[4],
+                              "AccelY": 0.3 * math.sin(2 * math.pi * 1.5 * t) + 0.02 * noise[5],
+                              "AccelZ": 9.81 + 0.8 * math.sin(2 * math.pi * 1.2 * t) + 0.02 * noise[6]}),
+               ("IMU_RATE", {"RollRate": 0.04 * math.cos(2 * math.pi * 1.5 * t) + 0.001 * noise[7],
+                             "PitchRate": 0.03 * math.cos(2 * math.pi * 1.9 * t) + 0.001 * noise[8],
+                             "YawRate": 0.001 * noise[9]})]
+        if k % 10 == 0:
+            out.append(("SUSP_MODE_REQ", {"ModeReq": int(self.mode)}))
+        return out
+
+    def run(self) -> None:
+        t0 = time.monotonic()
+        k = 0
+        try:
+            while not self.stop_event.is_set():
+                now = time.monotonic()
+                due = t0 + k * self.period_s
+                if now < due:
+                    self.stop_event.wait(due - now)
+                    continue
+                t = k * self.period_s
+                if not self.dropout[0] <= t < self.dropout[1]:
+                    for name, signals in self.frames_at(k):
+                        frame_id, data = self.encoder.encode(name, signals)
+                        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+                        self.sent += 1
+                else:
+                    self.frames_at(k)   # keep the noise sequence independent of the dropout
+                # The controller's frames reach this bus too; drain them so its queue stays small.
+                while self.bus.recv(timeout=0) is not None:
+                    pass
+                k += 1
+        except can.CanError as exc:
+            self.error = exc
+
+
+# ------------------------------------------------------------------------------------------------
+# the run
+# ------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m firmware_py run",
+                                description="Run the suspension controller on a CAN bus.")
+    p.add_argument("--config", help="TOML file merged over the shipped defaults")
+    p.add_argument("--interface", choices=("socketcan", "virtual", "udp_multicast"))
+    p.add_argument("--channel")
+    p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra"),
+                   help="mode until a SUSP_MODE_REQ arrives (default: controller.default_mode)")
+    p.add_argument("--trigger", choices=("clock", "frame"), default="clock")
+    p.add_argument("--duration", type=float, help="stop after S seconds (default: run until a signal)")
+    p.add_argument("--log", help="frame log; format by extension (.log candump, .asc, .blf)")
+    p.add_argument("--listen-only", action="store_true", help="shadow mode: compute, never send")
+    p.add_argument("--scenario", choices=SCENARIOS, help="built-in sensor scenario on the same channel")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("-q", "--quiet", action="store_true")
+    return p
+
+
+class Runner:
+    def __init__(self, args, config):
+        self.args = args
+        self.config = config
+        self.stop_requested = False
+        self.stop_reason = ""
+        self.sent_ok = {}
+        self.send_failures = 0
+        self.would_send = 0
+        self.frame_log: FrameLog | None = None
+        self._last_shadow_report = -math.inf
+        self.t_origin = 0.0
+
+    def request_stop(self, signum, _frame) -> None:
+        self.stop_requested = True
+        self.stop_reason = signal.Signals(signum).name
+
+    def send(self, frames, now_wall: float) -> None:
+        for frame_id, data in frames:
+            msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
+                              timestamp=now_wall, is_rx=False)
+            if self.args.listen_only:
+                self.would_send += 1
+                log.debug("shadow: would send 0x%03X %s", frame_id, data.hex())
+                continue
+            try:
+                self.bus.send(msg, timeout=self.config.runtime.period_s)
+            except can.CanError as exc:
+                self.send_failures += 1
+                self.core.report_bus_error(self._now_core(), f"send failed: {exc}")
+                continue
+            self.sent_ok[frame_id] = self.sent_ok.get(frame_id, 0) + 1
+            if self.frame_log is not None:
+                self.frame_log.on_message_received(msg)
+        if self.args.listen_only and now_wall - self._last_shadow_report >= 1.0:
+            self._last_shadow_report = now_wall
+            currents = ", ".join(f"{c:.3f}" for c in self.core.last_currents_A)
+            log.info("shadow: would command [%s] A, state %s, mode %s", currents,
+                     self.core.state.name, self.core.active_mode.name,
+                     extra={"fields": {"event": "shadow", "currents_A": list(self.core.last_currents_A),
+                                       "state": self.core.state.name}})
+
+    def _now_core(self) -> float:
+        return time.monotonic() if self.args.trigger == "clock" else time.time()
+
+    def handle_received(self, stamp, msg) -> list:
+        if stamp is None:  # the Notifier's reader failed: the bus is unusable
+            self.core.report_bus_error(self._now_core(), f"receive failed: {msg}")
+            return []
+        if self.args.trigger == "clock":
+            self.core.on_frame(msg.arbitration_id, bytes(msg.data), stamp,
+                               is_extended=msg.is_extended_id, is_error_frame=msg.is_error_frame,
+                               is_remote=msg.is_remote_frame)
+            return []
+        return self.trigger.feed(msg.arbitration_id, bytes(msg.data), stamp,
+                                 is_extended=msg.is_extended_id, is_error_frame=msg.is_error_frame,
+                                 is_remote=msg.is_remote_frame)
+
+    def run(self) -> int:
+        args, config = self.args, self.config
+        mode = ControlMode.from_cli(args.mode) if args.mode else None
+        self.core = ControllerCore(config, mode)
+        spec = resolve_bus_spec(config, args.interface, args.channel)
+        self.bus = open_bus(spec)
+        scenario_bus = None
+        notifier = None
+        scenario = None
+        drops_before = read_drop_counters(spec.interface, spec.channel)
+        try:
+            granted, _ = set_receive_buffer(self.bus, config.bus.receive_buffer_bytes)
+            log.info("bus %s open%s", spec.describe(),
+                     f", receive buffer {granted} bytes" if granted else "")
+            if args.log:
+                self.frame_log = FrameLog(args.log, config.logging)
+            if args.scenario == "demo":
+                scenario_bus = open_bus(spec)
+                scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
+                                        period_s=config.runtime.period_s)
+            stamp = (lambda msg: time.monotonic()) if args.trigger == "clock" else (lambda msg: msg.timestamp)
+            receiver = ReceiveQueue(stamp)
+            listeners = [receiver] + ([self.frame_log] if self.frame_log else [])
+            notifier = can.Notifier(self.bus, listeners, timeout=0.05)
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(signum, self.request_stop)
+            apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
+            if scenario is not None:
+                scenario.start()
+            t_start_wall = time.time()
+            if args.trigger == "clock":
+                self._run_clock(receiver, t_start_wall)
+            else:
+                self._run_frame(receiver, t_start_wall)
+            t_end = self._now_core()
+            final = self.core.safe_frames(t_end, cause=f"shutdown ({self.stop_reason or 'duration'})")
+            self.send(final, time.time())
+            duration = time.time() - t_start_wall
+        finally:
+            if scenario is not None:
+                scenario.stop_event.set()
+                scenario.join(timeout=1.0)
+            if notifier is not None:
+                notifier.stop()
+            if self.frame_log is not None:
+                self.frame_log.stop()
+            self.bus.shutdown()
+            if scenario_bus is not None:
+                scenario_bus.shutdown()
+        drops = drop_delta(drops_before, read_drop_counters(spec.interface, spec.channel))
+        print(self.summary(duration, drops, scenario))
+        return 0
+
+    def _run_clock(self, receiver: ReceiveQueue, t_start_wall: float) -> None:
+        config = self.config
+        self.trigger = trigger = ClockTrigger(self.core, config.runtime.period_s,
+                                              gc_control=config.runtime.gc_freeze)
+        q = receiver.queue
+
+        def idle(deadline: float) -> None:
+            while not self.stop_requested:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return
+                try:
+                    stamp, msg = q.get(timeout=remaining)
+                except queue.Empty:
+                    return
+                self.handle_received(stamp, msg)
+
+        trigger.start()
+        self.t_origin = trigger.t0
+        try:
+            end = None if self.args.duration is None else trigger.t0 + self.args.duration
+            while not self.stop_requested:
+                t_cycle, frames = trigger.step(idle)
+                if self.stop_requested:
+                    break
+                self.send(frames, time.time())
+                if end is not None and t_cycle >= end - 1e-9:
+                    break
+        finally:
+            trigger.stop()
+
+    def _run_frame(self, receiver: ReceiveQueue, t_start_wall: float) -> None:
+        period = self.config.runtime.period_s
+        self.trigger = trigger = FrameTrigger(self.core, period)
+        self.t_origin = t_start_wall
+        q = receiver.queue
+        end = None if self.args.duration is None else t_start_wall + self.args.duration
+        while not self.stop_requested and (end is None or time.time() < end):
+            try:
+                stamp, msg = q.get(timeout=period)
+            except queue.Empty:
+                results = trigger.advance_to(time.time() - period)
+            else:
+                results = self.handle_received(stamp, msg)
+            for _, frames in results:
+                self.send(frames, time.time())
+
+    def summary(self, duration: float, drops, scenario) -> str:
+        core, stats = self.core, self.core.stats
+        db = load_database()
+
+        def name(frame_id):
+            msg = db.get_message_by_frame_id(frame_id) if frame_id in {m.frame_id for m in db.messages} else None
+            return f"0x{frame_id:03X} {msg.name if msg else '?'}"
+
+        lines = [f"summary: {duration:.2f} s, {stats.cycles} cycles, final state {core.state.name}, "
+                 f"mode {core.active_mode.name} (requested {core.requested_mode.name})"]
+        lines.append("frames in:  " + (", ".join(
+            f"{name(i)} {n} (accepted {stats.frames_accepted[i]})" for i, n in sorted(stats.frames_in.items()))
+            or "none"))
+        if stats.ignored_ids:
+            lines.append("ignored:    " + ", ".join(f"0x{i:03X} x{n}" for i, n in sorted(stats.ignored_ids.items())))
+        out_word = "would send" if self.args.listen_only else "sent"
+        counts = stats.frames_out if self.args.listen_only else self.sent_ok
+        lines.append(f"frames out ({out_word}): " + (", ".join(
+            f"{name(i)} {n}" for i, n in sorted(counts.items())) or "none")
+            + (f"; send failures {self.send_failures}" if self.send_failures else ""))
+        if scenario is not None:
+            lines.append(f"scenario:   {scenario.sent} sensor frames sent")
+        lines.append("states:     " + ", ".join(f"{ControllerState(s).name} {n}"
+                                               for s, n in sorted(stats.state_cycles.items())) + " cycles")
+        for tr in core.transitions:
+            lines.append(f"  t={tr.t_s - self.t_origin:7.3f} s {tr.from_state.name} -> {tr.to_state.name}: {tr.cause}")
+        e2e = {f"0x{i:03X}": {k: v for k, v in vars(c).items() if v and k != "ok"}
+               for i, c in sorted(stats.e2e.items())}
+        e2e = {k: v for k, v in e2e.items() if v}
+        lines.append(f"faults:     timeouts {dict((f'0x{i:03X}', n) for i, n in stats.timeouts.items()) or 0}, "
+                     f"E2E {e2e or 0}, plausibility {dict(stats.plausibility) or 0}, "
+                     f"bus errors {dict(stats.bus_errors) or 0}, overruns {stats.overruns}, "
+                     f"invalid ModeReq {stats.mode_req_invalid}, error frames {stats.error_frames}")
+        lines.append(f"timing:     worst start lateness {getattr(self.trigger, 'lateness_max_s', 0.0) * 1e3:.2f} ms")
+        if drops is not None:
+            lines.append(f"kernel drops: {drops}")
+        if core.law_unavailable_reason:
+            lines.append(f"note:       {core.law_unavailable_reason}: SKYHOOK modes unavailable")
+        return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    config = load_config(args.config)
+    setup_logging(-1 if args.quiet else args.verbose)
+    runner = Runner(args, config)
+    try:
+        return runner.run()
+    except BusOpenError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BUS_ERROR

@@ -1,0 +1,546 @@
+"""The controller core: frames in, supervision, state machine, control law, frames out.
+
+No I/O and no clock: ``on_frame`` is called for every received frame with its reception time,
+``cycle(t)`` once per control period with the cycle's nominal time. Both triggers of
+``firmware_py.scheduler`` (real-time clock, lockstep/replay) drive this one object, so they reach
+identical decisions for identical inputs.
+
+State machine (CAN_MATRIX.md "State"):
+
+- INIT: fail-safe currents until every essential input (STRUT_POS, IMU_ACCEL, IMU_RATE received
+  and within their deadlines, all ten sensor signals plausible) is available and valid. Never
+  re-entered.
+- ACTIVE: the selected mode runs. A requested mode SAFE is *not* a fault: the state stays ACTIVE
+  with ActiveMode SAFE and the dampers get the fail-safe current.
+- DEGRADED: exactly one corner's strut signal is invalid (that corner at the fail-safe current,
+  the law allocates the other three: ``strut_valid``), or the control law reports its kinematics
+  outside the map (FaultKinematics; the law's documented fallback output is used).
+- SAFE: all four dampers at ``damper.fail_safe_current_A``, in the same cycle a cause is seen:
+  STRUT_POS or an IMU frame lost, E2E errors persisting on one of them, any IMU signal
+  implausible, two or more strut signals invalid, a bus error (error frame, bus-off, send
+  failure), ``supervision.overrun_safe_count`` overruns within ``runtime.lateness_window_s``, or
+  the control law raising. Left when no cause remains, every input that caused it having been
+  valid for ``supervision.recovery_debounce_s`` (per-input debounce, see supervision.py); it is
+  left for DEGRADED when exactly one strut is still invalid.
+
+Fault flags of SUSP_STATUS: timeouts and E2E/range describe what is present now (E2E: an error
+within the E2E window of any received ID; range: any signal's latest sample implausible, or an
+invalid ModeReq while it is the latest one); bus error is held for the recovery debounce after the
+event, overrun for ``runtime.lateness_window_s`` (the window CycleLatenessMax covers).
+
+Mode requests: a valid ModeReq switches the mode at the next cycle. Values 3...15 and a lost
+SUSP_MODE_REQ keep the current mode (a gateway hiccup must not switch the damping); both are
+logged and counted. Before any ModeReq arrives the configured default (or the constructor's
+``mode``) applies: CAN_MATRIX's "absent" is read as "never received". ActiveMode reports the
+selected mode in every state (State tells whether it runs). Without the control law package
+(firmware_py/control/law.py) or with a law that cannot be built, SKYHOOK modes are unavailable:
+the runtime runs SAFE behaviour, reports ActiveMode SAFE and logs why.
+"""
+from __future__ import annotations
+
+import enum
+import importlib
+import logging
+import math
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
+                               SUSP_STATUS, E2EStatus, FrameEncoder, load_database)
+from firmware_py.supervision import (ACCEL_SIGNALS, RATE_SIGNALS, STRUT_SIGNALS,
+                                     DebouncedValidity, Supervisor)
+from firmware_py.types import CORNERS, ControllerState, ControlMode, SupervisedInputs
+
+log = logging.getLogger("firmware_py.runtime")
+
+LATENESS_MAX_MS = 655.35      # CycleLatenessMax saturates at its DBC maximum
+OVERRUN_COUNT_MAX = 65535
+CURRENT_MAX_A = 4.095
+
+
+class Fault(enum.IntFlag):
+    """Bits 0..6 are SUSP_STATUS bits 24..30 in order; the rest are internal."""
+    STRUT_TIMEOUT = 1 << 0
+    IMU_TIMEOUT = 1 << 1
+    E2E = 1 << 2
+    RANGE = 1 << 3
+    OVERRUN = 1 << 4
+    BUS_ERROR = 1 << 5
+    KINEMATICS = 1 << 6
+    MODE_REQ_TIMEOUT = 1 << 8
+    MODE_UNAVAILABLE = 1 << 9
+    CONTROL_LAW_ERROR = 1 << 10
+
+
+STATUS_FAULT_SIGNALS = (
+    (Fault.STRUT_TIMEOUT, "FaultStrutTimeout"), (Fault.IMU_TIMEOUT, "FaultImuTimeout"),
+    (Fault.E2E, "FaultE2E"), (Fault.RANGE, "FaultRange"), (Fault.OVERRUN, "FaultOverrun"),
+    (Fault.BUS_ERROR, "FaultBusError"), (Fault.KINEMATICS, "FaultKinematics"))
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    t_s: float
+    from_state: ControllerState
+    to_state: ControllerState
+    cause: str
+
+
+@dataclass
+class RuntimeStats:
+    cycles: int = 0
+    frames_in: Counter = field(default_factory=Counter)        # every data frame by ID
+    frames_accepted: Counter = field(default_factory=Counter)  # passed length/CRC/counter
+    frames_out: Counter = field(default_factory=Counter)       # encoded by cycle()/safe_frames()
+    ignored_ids: Counter = field(default_factory=Counter)      # IDs SUSP does not receive
+    error_frames: int = 0
+    remote_frames: int = 0
+    extended_frames: int = 0
+    e2e: dict = field(default_factory=dict)                    # ID -> codec.E2ECounters
+    plausibility: Counter = field(default_factory=Counter)     # kind -> samples
+    plausibility_by_signal: dict = field(default_factory=dict)  # (signal, kind) -> samples
+    timeouts: Counter = field(default_factory=Counter)         # ID -> loss events
+    mode_req_invalid: int = 0                                  # frames with ModeReq 3..15
+    mode_req_lost: int = 0                                     # SUSP_MODE_REQ loss events
+    mode_unavailable_cycles: int = 0
+    overruns: int = 0                                          # missed deadlines
+    bus_errors: Counter = field(default_factory=Counter)       # reason -> events
+    state_cycles: Counter = field(default_factory=Counter)     # ControllerState -> cycles
+    law_errors: int = 0
+    law_nonfinite: int = 0
+
+
+def _load_control_law(config):
+    """(law, None) or (None, reason): the control law is optional until it is installed."""
+    try:
+        law_module = importlib.import_module("firmware_py.control.law")
+    except ImportError as exc:
+        return None, f"control law not installed ({exc})"
+    try:
+        rcmap_module = importlib.import_module("firmware_py.kinematics.rcmap")
+        rc_map = rcmap_module.RollCentreMap.load_default(config)
+        return law_module.ControlLaw(config, rc_map), None
+    except ImportError as exc:
+        return None, f"roll-centre map module not installed ({exc})"
+    except (ValueError, OSError, KeyError) as exc:
+        # KinematicsError is a ValueError: a map built for another geometry is refused.
+        return None, f"control law cannot be built: {exc}"
+
+
+_AUTO = object()
+
+
+class ControllerCore:
+    """One controller instance. ``control_law`` defaults to the installed ControlLaw (if any)."""
+
+    def __init__(self, config, mode: ControlMode | None = None, *, control_law=_AUTO, db=None):
+        self.config = config
+        self.db = db or load_database()
+        self.supervisor = Supervisor(config, self.db)
+        self.encoder = FrameEncoder(self.db)
+        self.fail_safe_current_A = float(config.damper.fail_safe_current_A)
+        self.period_s = float(config.runtime.period_s)
+        if control_law is _AUTO:
+            self.control_law, self.law_unavailable_reason = _load_control_law(config)
+        else:
+            self.control_law = control_law
+            self.law_unavailable_reason = None if control_law is not None else "no control law given"
+        if self.control_law is None:
+            log.warning("control modes unavailable: %s; running SAFE behaviour only",
+                        self.law_unavailable_reason,
+                        extra={"fields": {"event": "mode_unavailable",
+                                          "reason": self.law_unavailable_reason}})
+        self._law_observe = getattr(self.control_law, "observe", None)
+        self.default_mode = mode if mode is not None else ControlMode.from_cli(config.controller.default_mode)
+        self.requested_mode = self.default_mode
+        self.active_mode = self._runnable(self.requested_mode)
+        self.state = ControllerState.INIT
+        self.faults = Fault(0)
+        self.transitions: list[Transition] = []
+        self.stats = RuntimeStats(e2e=self.supervisor.e2e.counters,
+                                  plausibility_by_signal=self.supervisor.plausibility_counts)
+        self.last_output = None
+        self.last_currents_A: tuple[float, float, float, float] = (self.fail_safe_current_A,) * 4
+        self.last_inputs: SupervisedInputs | None = None
+        debounce = config.supervision.recovery_debounce_s
+        self._bus = DebouncedValidity(debounce)
+        self._overrun = DebouncedValidity(debounce)
+        self._kinematics = DebouncedValidity(debounce)
+        self._law_health = DebouncedValidity(debounce)
+        self._bus_error_reason = ""
+        self._law_error_text = ""
+        self._pending_bus_errors: list[tuple[float, str]] = []
+        self._overrun_times: deque = deque()
+        self._overrun_count = 0
+        self._lateness: deque = deque()          # (t, lateness) with decreasing lateness: window max
+        self._lateness_window_s = float(config.runtime.lateness_window_s)
+        self._law_fed_previous_cycle = False
+        self._last_mode_raw: int | None = None
+        self._mode_req_was_present = False
+        self._reported_unavailable_mode: ControlMode | None = None
+        self._received_ids = self.supervisor.received_ids
+        if self.active_mode != self.requested_mode:
+            self._report_unavailable(self.requested_mode)
+
+    # ----------------------------------------------------------------------------------------
+    # inputs
+    # ----------------------------------------------------------------------------------------
+    def on_frame(self, frame_id: int, data: bytes, timestamp: float, is_extended: bool = False,
+                 is_error_frame: bool = False, is_remote: bool = False) -> None:
+        stats = self.stats
+        if is_error_frame:
+            stats.error_frames += 1
+            self.report_bus_error(timestamp, "error frame")
+            return
+        if is_remote:
+            stats.remote_frames += 1
+            return
+        if is_extended:
+            stats.extended_frames += 1
+            return
+        if frame_id not in self._received_ids:
+            stats.ignored_ids[frame_id] += 1
+            return
+        stats.frames_in[frame_id] += 1
+        status = self.supervisor.on_frame(frame_id, bytes(data), timestamp)
+        if status.accepted:
+            stats.frames_accepted[frame_id] += 1
+            if frame_id == SUSP_MODE_REQ:
+                self._on_mode_request(timestamp)
+            else:
+                for m in self.supervisor._by_frame[frame_id]:
+                    if m.fault is not None:
+                        stats.plausibility[m.fault.value] += 1
+        elif status is not E2EStatus.REPEATED:
+            log.debug("frame 0x%03X discarded: %s", frame_id, status.value,
+                      extra={"fields": {"event": "e2e", "id": frame_id, "status": status.value}})
+
+    def _on_mode_request(self, timestamp: float) -> None:
+        raw = self.supervisor.mode_req_raw
+        if raw not in ControlMode._value2member_map_:
+            self.stats.mode_req_invalid += 1
+            if raw != self._last_mode_raw:
+                log.warning("invalid ModeReq %d ignored, keeping %s", raw, self.requested_mode.name,
+                            extra={"fields": {"event": "mode_req_invalid", "t_s": timestamp,
+                                              "value": raw}})
+        self._last_mode_raw = raw
+
+    def report_bus_error(self, t_s: float, reason: str) -> None:
+        """Error frame, bus-off, send failure: SAFE in the next cycle, held for the debounce."""
+        self.stats.bus_errors[reason] += 1
+        self._pending_bus_errors.append((t_s, reason))
+
+    # ----------------------------------------------------------------------------------------
+    # cycle
+    # ----------------------------------------------------------------------------------------
+    def cycle(self, t_s: float, lateness_s: float = 0.0, overrun: bool = False,
+              missed_cycles: int | None = None) -> list[tuple[int, bytes]]:
+        """One control period at nominal time ``t_s``: returns [DAMPER_CMD, SUSP_STATUS].
+
+        ``overrun`` marks a cycle that started more than a period late; ``missed_cycles`` is the
+        number of deadlines skipped for it (default 1), which OverrunCount accumulates.
+        """
+        stats = self.stats
+        stats.cycles += 1
+        sup = self.supervisor
+        self._timing(t_s, lateness_s, overrun, missed_cycles)
+        for t_err, reason in self._pending_bus_errors:
+            self._bus.fault(max(t_err, t_s))
+            self._bus_error_reason = reason
+        self._pending_bus_errors.clear()
+        self._bus.clear()
+
+        for frame in sup.update_deadlines(t_s):
+            stats.timeouts[frame.frame_id] += 1
+            log.warning("%s lost (not received for %.0f ms)", frame.name, frame.timeout_s * 1000,
+                        extra={"fields": {"event": "timeout", "t_s": t_s, "id": frame.frame_id}})
+            if frame.frame_id == SUSP_MODE_REQ:
+                stats.mode_req_lost += 1
+        self._update_mode(t_s)
+
+        strut_valid = [sup.signal_valid(name, t_s) for name in STRUT_SIGNALS]
+        imu_ok_now = all(sup.signals[n].raw is not None and sup.signals[n].fault is None
+                         for n in ACCEL_SIGNALS + RATE_SIGNALS)
+        frames_ok_now = all(sup.frames[f].available and not sup.frames[f].lost
+                            for f in (STRUT_POS, IMU_ACCEL, IMU_RATE))
+        inputs = self._inputs(t_s, strut_valid)
+        self.last_inputs = inputs
+
+        safe_causes = self._safe_causes(t_s, strut_valid)
+        self._decide_state(t_s, safe_causes, self._degraded_causes(t_s, strut_valid), strut_valid)
+
+        # The law runs whenever its inputs are usable, whatever the state, so its filters see
+        # every sample: step() where its currents are used (ACTIVE/DEGRADED with a control mode),
+        # observe() elsewhere. What step() reports (kinematics, a failure) acts in this cycle.
+        law_output = None
+        law_fed = False
+        if self.control_law is not None and frames_ok_now and imu_ok_now and sum(strut_valid) >= 3:
+            uses_output = (self.active_mode != ControlMode.SAFE
+                           and self.state in (ControllerState.ACTIVE, ControllerState.DEGRADED))
+            law_output, law_fed = self._run_law(inputs, t_s, uses_output)
+            if law_output is not None:
+                self.last_output = law_output
+                if law_output.kinematics_ok:
+                    self._kinematics.clear()
+                else:
+                    self._kinematics.fault(t_s)
+            if law_output is not None or not law_fed:
+                safe_causes = self._safe_causes(t_s, strut_valid)
+                self._decide_state(t_s, safe_causes, self._degraded_causes(t_s, strut_valid),
+                                   strut_valid)
+        self._law_fed_previous_cycle = law_fed
+        if law_output is None:
+            # Nobody asked the map this cycle: the kinematics verdict is unknown, not bad.
+            self._kinematics.clear()
+        self.faults = self._fault_flags(t_s)
+        stats.state_cycles[self.state] += 1
+
+        currents = self._currents(law_output, strut_valid)
+        self.last_currents_A = currents
+        return self._encode(currents)
+
+    def safe_frames(self, t_s: float, cause: str = "shutdown") -> list[tuple[int, bytes]]:
+        """Fail-safe DAMPER_CMD and a SAFE SUSP_STATUS (shutdown, fatal errors)."""
+        if self.state != ControllerState.SAFE:
+            self._transition(t_s, ControllerState.SAFE, cause)
+        currents = (self.fail_safe_current_A,) * 4
+        self.last_currents_A = currents
+        return self._encode(currents)
+
+    # ----------------------------------------------------------------------------------------
+    # helpers
+    # ----------------------------------------------------------------------------------------
+    def _timing(self, t_s, lateness_s, overrun, missed_cycles) -> None:
+        window = self._lateness
+        while window and window[-1][1] <= lateness_s:
+            window.pop()
+        window.append((t_s, lateness_s))
+        horizon = t_s - self._lateness_window_s
+        while window[0][0] <= horizon:
+            window.popleft()
+        times = self._overrun_times
+        if overrun:
+            missed = 1 if missed_cycles is None else max(1, int(missed_cycles))
+            self.stats.overruns += missed
+            self._overrun_count = min(OVERRUN_COUNT_MAX, self._overrun_count + missed)
+            times.append(t_s)
+            log.warning("overrun: cycle started %.2f ms late, %d deadline(s) skipped",
+                        lateness_s * 1e3, missed,
+                        extra={"fields": {"event": "overrun", "t_s": t_s, "lateness_s": lateness_s,
+                                          "missed": missed}})
+        while times and times[0] <= horizon:
+            times.popleft()
+        limit = self.config.supervision.overrun_safe_count
+        if limit and len(times) >= limit:
+            self._overrun.fault(t_s)
+        else:
+            self._overrun.clear()
+
+    @property
+    def cycle_lateness_max_s(self) -> float:
+        return self._lateness[0][1] if self._lateness else 0.0
+
+    @property
+    def overrun_count(self) -> int:
+        return self._overrun_count
+
+    def _runnable(self, mode: ControlMode) -> ControlMode:
+        if mode == ControlMode.SAFE or self.control_law is not None:
+            return mode
+        return ControlMode.SAFE
+
+    def _report_unavailable(self, mode: ControlMode) -> None:
+        if self._reported_unavailable_mode != mode:
+            self._reported_unavailable_mode = mode
+            log.warning("mode %s unavailable (%s): running SAFE", mode.cli_name,
+                        self.law_unavailable_reason,
+                        extra={"fields": {"event": "mode_unavailable", "mode": mode.name,
+                                          "reason": self.law_unavailable_reason}})
+
+    def _update_mode(self, t_s: float) -> None:
+        raw = self.supervisor.mode_request()
+        present = raw is not None
+        if self._mode_req_was_present and not present:
+            log.warning("SUSP_MODE_REQ lost: keeping mode %s", self.requested_mode.name,
+                        extra={"fields": {"event": "mode_req_lost", "t_s": t_s}})
+        self._mode_req_was_present = present
+        if present and raw in ControlMode._value2member_map_:
+            mode = ControlMode(raw)
+            if mode != self.requested_mode:
+                log.info("mode request %s -> %s", self.requested_mode.name, mode.name,
+                         extra={"fields": {"event": "mode", "t_s": t_s, "from": self.requested_mode.name,
+                                           "to": mode.name}})
+                self.requested_mode = mode
+        active = self._runnable(self.requested_mode)
+        if active != self.requested_mode:
+            self.stats.mode_unavailable_cycles += 1
+            self._report_unavailable(self.requested_mode)
+        self.active_mode = active
+
+    def _inputs(self, t_s: float, strut_valid: list[bool]) -> SupervisedInputs:
+        sig = self.supervisor.signals
+        # An invalid corner carries its last plausible value: the law ignores it for control but
+        # may still need a number for the map lookup.
+        struts = [sig[n].last_plausible * 1e-3 for n in STRUT_SIGNALS]
+        return SupervisedInputs(
+            t_s=t_s, strut_defl_m=struts, strut_valid=list(strut_valid),
+            accel_m_per_s2=[sig[n].physical for n in ACCEL_SIGNALS],
+            rate_rad_per_s=[sig[n].physical for n in RATE_SIGNALS])
+
+    def _run_law(self, inputs: SupervisedInputs, t_s: float, uses_output: bool):
+        """(output or None, fed): ``fed`` is False when the law raised."""
+        law = self.control_law
+        try:
+            if not self._law_fed_previous_cycle:
+                law.reset()    # a gap in the samples: start the filters afresh
+            if not uses_output and self._law_observe is not None:
+                self._law_observe(inputs, (self.fail_safe_current_A,) * 4)
+                self._law_health.clear()
+                return None, True
+            mode = self.active_mode if self.active_mode != ControlMode.SAFE else ControlMode.SKYHOOK_RA
+            output = law.step(inputs, mode)
+        except Exception as exc:  # noqa: BLE001 - a failing law must leave the dampers fail-safe
+            self.stats.law_errors += 1
+            self._law_health.fault(t_s)
+            self._law_error_text = f"{type(exc).__name__}: {exc}"
+            log.error("control law failed: %s", self._law_error_text,
+                      extra={"fields": {"event": "law_error", "t_s": t_s}})
+            return None, False
+        self._law_health.clear()
+        if not uses_output:
+            return None, True      # a law without observe(): stepped only to stay warm
+        return output, True
+
+    def _safe_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
+        sup = self.supervisor
+        causes = []
+        for frame_id in (STRUT_POS, IMU_ACCEL, IMU_RATE):
+            frame = sup.frames[frame_id]
+            if not frame.available:
+                causes.append(f"{frame.name} not received")
+            elif not frame.deadline.valid(t_s):
+                causes.append(f"{frame.name} lost" if frame.lost else f"{frame.name} recovering")
+            if frame.available and not frame.e2e.valid(t_s):
+                causes.append(f"{frame.name} E2E errors persisting")
+        for name in ACCEL_SIGNALS + RATE_SIGNALS:
+            if sup.signals[name].raw is not None and not sup.signal_valid(name, t_s):
+                causes.append(self._signal_cause(name))
+        invalid = [i for i, ok in enumerate(strut_valid) if not ok]
+        if len(invalid) >= 2:
+            causes.append(f"{len(invalid)} struts invalid: "
+                          + ", ".join(self._signal_cause(STRUT_SIGNALS[i]) for i in invalid))
+        if not self._bus.valid(t_s):
+            causes.append(f"bus error: {self._bus_error_reason}")
+        if not self._overrun.valid(t_s):
+            causes.append("overruns persisting")
+        if not self._law_health.valid(t_s):
+            causes.append(f"control law error: {self._law_error_text}")
+        return causes
+
+    def _degraded_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
+        causes = [f"corner {CORNERS[i]}: {self._signal_cause(STRUT_SIGNALS[i])}"
+                  for i, ok in enumerate(strut_valid) if not ok]
+        if not self._kinematics.valid(t_s):
+            causes.append("kinematics outside the map")
+        return causes
+
+    def _signal_cause(self, name: str) -> str:
+        m = self.supervisor.signals[name]
+        if m.raw is None:
+            return f"{name} not received"
+        return f"{name} {m.fault.value}" if m.fault is not None else f"{name} recovering"
+
+    def _decide_state(self, t_s: float, safe_causes: list[str], degraded_causes: list[str],
+                      strut_valid: list[bool]) -> None:
+        state = self.state
+        if state == ControllerState.INIT:
+            # Every input valid, including all four struts; kinematics outside the map is not an
+            # input fault and leaves INIT for DEGRADED.
+            if not safe_causes and all(strut_valid):
+                target = ControllerState.DEGRADED if degraded_causes else ControllerState.ACTIVE
+                cause = "all essential inputs valid"
+                if degraded_causes:
+                    cause += "; " + "; ".join(degraded_causes)
+                self._transition(t_s, target, cause)
+            return
+        if safe_causes:
+            if state != ControllerState.SAFE:
+                self._transition(t_s, ControllerState.SAFE, "; ".join(safe_causes))
+            return
+        if degraded_causes:
+            if state != ControllerState.DEGRADED:
+                self._transition(t_s, ControllerState.DEGRADED, "; ".join(degraded_causes))
+            return
+        if state != ControllerState.ACTIVE:
+            cause = ("inputs valid for the recovery debounce" if state == ControllerState.SAFE
+                     else "degraded cause cleared")
+            self._transition(t_s, ControllerState.ACTIVE, cause)
+
+    def _transition(self, t_s: float, to_state: ControllerState, cause: str) -> None:
+        record = Transition(t_s, self.state, to_state, cause)
+        self.transitions.append(record)
+        log.info("transition %s -> %s at t=%.3f s: %s", record.from_state.name, to_state.name,
+                 t_s, cause,
+                 extra={"fields": {"event": "transition", "t_s": t_s, "from": record.from_state.name,
+                                   "to": to_state.name, "cause": cause}})
+        self.state = to_state
+
+    def _fault_flags(self, t_s: float) -> Fault:
+        sup = self.supervisor
+        flags = Fault(0)
+        strut = sup.frames[STRUT_POS]
+        if strut.lost:
+            flags |= Fault.STRUT_TIMEOUT
+        if sup.frames[IMU_ACCEL].lost or sup.frames[IMU_RATE].lost:
+            flags |= Fault.IMU_TIMEOUT
+        if sup.e2e_error_present():
+            flags |= Fault.E2E
+        mode_raw = sup.mode_request()
+        if sup.implausible_now() or (mode_raw is not None
+                                     and mode_raw not in ControlMode._value2member_map_):
+            flags |= Fault.RANGE
+        if self._overrun_times:
+            flags |= Fault.OVERRUN
+        if not self._bus.valid(t_s):
+            flags |= Fault.BUS_ERROR
+        if not self._kinematics.ok_now:
+            flags |= Fault.KINEMATICS
+        if sup.frames[SUSP_MODE_REQ].lost:
+            flags |= Fault.MODE_REQ_TIMEOUT
+        if self.active_mode != self.requested_mode:
+            flags |= Fault.MODE_UNAVAILABLE
+        if not self._law_health.valid(t_s):
+            flags |= Fault.CONTROL_LAW_ERROR
+        return flags
+
+    def _currents(self, law_output, strut_valid: list[bool]) -> tuple[float, float, float, float]:
+        fail_safe = self.fail_safe_current_A
+        if (self.state not in (ControllerState.ACTIVE, ControllerState.DEGRADED)
+                or self.active_mode == ControlMode.SAFE or law_output is None):
+            return (fail_safe,) * 4
+        currents = []
+        for i, value in enumerate(law_output.currents_A):
+            value = float(value)
+            if not math.isfinite(value):
+                self.stats.law_nonfinite += 1
+                value = fail_safe
+            elif not strut_valid[i]:
+                value = fail_safe
+            currents.append(min(CURRENT_MAX_A, max(0.0, value)))
+        return tuple(currents)
+
+    def _encode(self, currents) -> list[tuple[int, bytes]]:
+        cmd = self.encoder.encode("DAMPER_CMD", {
+            "Current_FL": currents[0], "Current_FR": currents[1],
+            "Current_RL": currents[2], "Current_RR": currents[3]})
+        flags = self.faults
+        status_signals = {name: int(bool(flags & bit)) for bit, name in STATUS_FAULT_SIGNALS}
+        status_signals.update({
+            "State": int(self.state), "ActiveMode": int(self.active_mode),
+            "OverrunCount": self._overrun_count,
+            "CycleLatenessMax": min(LATENESS_MAX_MS, max(0.0, self.cycle_lateness_max_s * 1e3)),
+        })
+        status = self.encoder.encode("SUSP_STATUS", status_signals)
+        self.stats.frames_out[DAMPER_CMD] += 1
+        self.stats.frames_out[SUSP_STATUS] += 1
+        return [cmd, status]

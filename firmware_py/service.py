@@ -1,0 +1,144 @@
+"""``python -m firmware_py service print|install``: the controller as a systemd service.
+
+The unit template ships with the package (``firmware_py/data/susp-controller.service``). Rendering
+fills it from the validated configuration: the configuration path, the Python interpreter that
+has this package installed, the CAN log path, ``WatchdogSec``, ``LimitRTPRIO`` (from
+``runtime.realtime_priority``), ``CPUAffinity`` (from ``runtime.cpu_affinity``) and, for
+socketcan, a dependency on the CAN network device. ``install`` writes the unit into a unit
+directory (keeping the previous one as ``<unit>.previous`` for a roll-back); enabling and starting
+stay explicit ``systemctl`` steps, printed at the end.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shlex
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Sequence
+
+from firmware_py.config import ConfigError, load_config
+
+UNIT_NAME = "susp-controller.service"
+DEFAULT_UNIT_DIR = "/etc/systemd/system"
+DEFAULT_CONFIG_PATH = "/etc/susp-controller/config.toml"
+DEFAULT_LOG_PATH = "/var/log/susp-controller/can.log"
+# 1 s: a hundred 10 ms cycles; the loop watchdog withholds pings after ten missed cycles, so a
+# stalled loop is restarted within about a second while scheduling noise never trips it.
+DEFAULT_WATCHDOG_S = 1.0
+PLACEHOLDER = re.compile(r"@[A-Z_]+@")
+
+
+def unit_template() -> str:
+    return resources.files("firmware_py.data").joinpath(UNIT_NAME).read_text("utf-8")
+
+
+def _systemd_quote(word: str) -> str:
+    # systemd splits ExecStart like a shell (quotes, backslashes); shlex quoting is compatible
+    # for paths. A '%' is a systemd specifier and must be doubled; '$' would expand variables.
+    return shlex.quote(word).replace("%", "%%").replace("$", "$$")
+
+
+def _device_unit(channel: str) -> str:
+    # systemd names network devices sys-subsystem-net-devices-<ifname>.device ('-' escaped)
+    escaped = channel.replace("-", "\\x2d")
+    return f"sys-subsystem-net-devices-{escaped}.device"
+
+
+def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.PathLike = DEFAULT_LOG_PATH,
+                python: str | None = None, watchdog_s: float = DEFAULT_WATCHDOG_S,
+                user: str | None = None, listen_only: bool = False,
+                extra_args: Sequence[str] = ()) -> str:
+    """The unit text for ``config`` (a validated ``Config``) loaded from ``config_path``."""
+    if watchdog_s < 20 * config.runtime.period_s:
+        raise ConfigError("--watchdog-sec", watchdog_s,
+                          f"must be at least 20 control periods ({20 * config.runtime.period_s:g} s)")
+    bus = config.bus
+    if bus.interface == "socketcan":
+        device = _device_unit(bus.channel)
+        bus_lines = f"After={device}\nBindsTo={device}"
+    else:
+        bus_lines = f"# bus {bus.interface}:{bus.channel} has no device unit to wait for"
+    cpus = config.runtime.cpu_affinity
+    cpu_line = (f"CPUAffinity={' '.join(str(c) for c in cpus)}" if cpus
+                else "# CPUAffinity not set: runtime.cpu_affinity is empty (no pinning)")
+    user_lines = (f"User={user}" if user else
+                  "# No fixed account: a transient system user owns the log directory\nDynamicUser=yes")
+    args = list(extra_args) + (["--listen-only"] if listen_only else [])
+    fields = {
+        "CHANNEL": f"{bus.interface}:{bus.channel}",
+        "BUS_DEPENDENCY_LINES": bus_lines,
+        "PYTHON": _systemd_quote(python or sys.executable),
+        "CONFIG": _systemd_quote(str(Path(config_path).absolute())),
+        "LOG": _systemd_quote(str(Path(log_path).absolute())),
+        "EXTRA_ARGS": "".join(" " + _systemd_quote(a) for a in args),
+        "WATCHDOG_SEC": f"{watchdog_s:g}s",
+        "RTPRIO": str(config.runtime.realtime_priority),
+        "CPU_AFFINITY_LINE": cpu_line,
+        "USER_LINES": user_lines,
+    }
+    text = PLACEHOLDER.sub(lambda m: fields[m.group(0)[1:-1]], unit_template())
+    return text
+
+
+def install_unit(text: str, unit_dir: str | os.PathLike = DEFAULT_UNIT_DIR,
+                 name: str = UNIT_NAME) -> tuple[Path, Path | None]:
+    """Write the unit atomically; a different existing unit is kept as ``<name>.previous``.
+    Returns (unit path, previous path or None)."""
+    directory = Path(unit_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    target = directory / name
+    previous = None
+    if target.exists() and target.read_text("utf-8") != text:
+        previous = directory / (name + ".previous")
+        previous.write_text(target.read_text("utf-8"), "utf-8")
+    partial = directory / (name + ".part")
+    partial.write_text(text, "utf-8")
+    os.chmod(partial, 0o644)
+    os.replace(partial, target)
+    return target, previous
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m firmware_py service",
+                                     description="Print or install the controller's systemd unit.")
+    parser.add_argument("action", choices=("print", "install"))
+    parser.add_argument("--config", default=None,
+                        help=f"configuration file the service will load (default {DEFAULT_CONFIG_PATH})")
+    parser.add_argument("--unit-dir", default=DEFAULT_UNIT_DIR,
+                        help=f"where install writes the unit (default {DEFAULT_UNIT_DIR})")
+    parser.add_argument("--log", default=DEFAULT_LOG_PATH, help=f"CAN log of the service (default {DEFAULT_LOG_PATH})")
+    parser.add_argument("--watchdog-sec", type=float, default=DEFAULT_WATCHDOG_S,
+                        help=f"systemd WatchdogSec (default {DEFAULT_WATCHDOG_S:g})")
+    parser.add_argument("--user", default=None, help="run as this account (default: DynamicUser)")
+    parser.add_argument("--python", default=None, help="interpreter (default: this one)")
+    parser.add_argument("--listen-only", action="store_true",
+                        help="shadow deployment: the service receives and computes but never sends")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    config_path = Path(args.config or DEFAULT_CONFIG_PATH)
+    if config_path.is_file():
+        config = load_config(config_path)
+    elif args.action == "install":
+        raise ConfigError(str(config_path), "<file>",
+                          "does not exist: install refuses a unit that points to no configuration")
+    else:
+        print(f"# note: {config_path} does not exist; rendered from the shipped defaults",
+              file=sys.stderr)
+        config = load_config(None)
+    text = render_unit(config, config_path=config_path, log_path=args.log, python=args.python,
+                       watchdog_s=args.watchdog_sec, user=args.user, listen_only=args.listen_only)
+    if args.action == "print":
+        sys.stdout.write(text)
+        return 0
+    target, previous = install_unit(text, args.unit_dir)
+    print(f"installed {target}")
+    if previous is not None:
+        print(f"previous unit kept as {previous}")
+    print("next: systemctl daemon-reload && systemctl enable --now " + UNIT_NAME)
+    return 0

@@ -1,0 +1,322 @@
+"""The reference's 12 cases for every controller, side by side with [T] tables 5-11, and the demo.
+
+Every run is an independent ``hil.harness.run_closed_loop`` on the virtual lockstep bus, in a
+process pool (one run per worker at a time; the plant and controller of one run share a process).
+Results are collected by (case, controller), so the output does not depend on completion order.
+"""
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from hil import report
+from hil.reference import TABLE_METRICS, load_reference, reference_value
+
+CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra")
+REFERENCE_CONTROLLERS = ("passive", "sky-cg", "sky-ra")   # what [T] tabulates
+SEMI_ACTIVE = ("sky-cg", "sky-ra")
+
+
+@dataclass(frozen=True)
+class Case:
+    key: str           # the reference's case name
+    track: str         # plant_sim track name
+    speed_kmh: float | None  # None: the track's own speed (natural-frequency tracks)
+
+
+CASES = (
+    Case("iso-smooth@10", "iso-smooth", 10.0),
+    Case("iso-smooth@15", "iso-smooth", 15.0),
+    Case("iso-rough@5", "iso-rough", 5.0),
+    Case("iso-rough@10", "iso-rough", 10.0),
+    Case("washboard-asym@10", "washboard-asym", 10.0),
+    Case("washboard-sym@10", "washboard-sym", 10.0),
+    Case("nf-heave", "nf-heave", None),
+    Case("nf-pitch", "nf-pitch", None),
+    Case("nf-roll", "nf-roll", None),
+    Case("nf-wheelhop", "nf-wheelhop", None),
+    Case("bump-sym@8", "bump-sym", 8.0),
+    Case("bump-asym@8", "bump-asym", 8.0),
+)
+CASE_BY_KEY = {c.key: c for c in CASES}
+DEMO_CASES = ("iso-rough@10", "washboard-asym@10")
+QUICK_DURATION_S = 6.0
+DEMO_DURATION_S = 12.0
+
+
+# --------------------------------------------------------------------------------------------
+# running
+# --------------------------------------------------------------------------------------------
+def _run_one(job: tuple) -> tuple[str, str, dict]:
+    from hil.harness import run_closed_loop  # noqa: PLC0415  (imported in the worker)
+    config, case_key, controller, duration_s, seed, out_dir = job
+    case = CASE_BY_KEY[case_key]
+    metrics = run_closed_loop(config, controller, case.track, case.speed_kmh, duration_s, seed,
+                              out_dir=Path(out_dir))
+    return case_key, controller, metrics
+
+
+def run_matrix(config, cases, controllers, out_dir: Path, *, duration_s: float | None, seed: int,
+               jobs: int | None, desc: str) -> dict[str, dict[str, dict]]:
+    """Run every (case, controller) into ``out_dir/runs/<case>/<controller>``; returns
+    results[case][controller] = metrics."""
+    jobs_list = [(config, c, k, duration_s, seed, str(out_dir / "runs" / c.replace("@", "_at_") / k))
+                 for c in cases for k in controllers]
+    results: dict[str, dict[str, dict]] = {c: {} for c in cases}
+    workers = max(1, min(jobs or os.cpu_count() or 1, len(jobs_list)))
+    if workers == 1:
+        for job in tqdm(jobs_list, desc=desc, unit="run"):
+            case_key, controller, metrics = _run_one(job)
+            results[case_key][controller] = metrics
+        return results
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(_run_one, job) for job in jobs_list]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc=desc, unit="run"):
+            case_key, controller, metrics = fut.result()
+            results[case_key][controller] = metrics
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# targets (the issue's acceptance criteria; evaluated, never tuned towards)
+# --------------------------------------------------------------------------------------------
+def _ratio(a, b):
+    return None if a is None or b in (None, 0) else a / b
+
+
+def evaluate_targets(results: dict[str, dict[str, dict]]) -> list[dict]:
+    rough = results.get("iso-rough@10", {})
+    wash = results.get("washboard-asym@10", {})
+
+    def get(run, key, sub=None):
+        if not run:
+            return None
+        v = run.get(key)
+        return v.get(sub) if (sub and isinstance(v, dict)) else v
+
+    targets = []
+
+    def add(name, description, value, limit, passed):
+        targets.append({"name": name, "description": description,
+                        "value": None if value is None else float(f"{value:.6g}"),
+                        "limit": limit, "pass": None if passed is None else bool(passed)})
+
+    r = _ratio(get(rough.get("sky-ra"), "heave_rms"), get(rough.get("passive"), "heave_rms"))
+    add("heave_ratio_iso_rough_10", "sky-ra / passive heave RMS, iso-rough 10 km/h", r, "<= 0.5",
+        None if r is None else r <= 0.5)
+    r = _ratio(get(wash.get("sky-ra"), "heave_rms"), get(wash.get("passive"), "heave_rms"))
+    add("heave_ratio_washboard_asym_10", "sky-ra / passive heave RMS, washboard-asym 10 km/h", r, "<= 0.3",
+        None if r is None else r <= 0.3)
+    r = _ratio(get(rough.get("sky-ra"), "aw_seat", "z"), get(rough.get("passive"), "aw_seat", "z"))
+    add("seat_z_weighted_ratio_iso_rough_10", "sky-ra / passive ISO 2631 Wk seat z, iso-rough 10 km/h", r,
+        "<= 0.5", None if r is None else r <= 0.5)
+    lo = get(rough.get("sky-ra"), "lift_off")
+    add("no_lift_off_sky_ra_iso_rough_10", "no wheel lift-off with sky-ra, iso-rough 10 km/h",
+        get(rough.get("sky-ra"), "lift_off_s"), "lift_off_s == 0", None if lo is None else not lo)
+    ra, cg = get(rough.get("sky-ra"), "roll_rms"), get(rough.get("sky-cg"), "roll_rms")
+    add("roll_sky_ra_le_sky_cg_iso_rough_10", "sky-ra roll RMS / sky-cg roll RMS, iso-rough 10 km/h",
+        _ratio(ra, cg), "<= 1.0", None if ra is None or cg is None else ra <= cg)
+    ride, handling = get(rough.get("passive-ride"), "heave_rms"), get(rough.get("passive-handling"), "heave_rms")
+    best = None if ride is None or handling is None else min(ride, handling)
+    r = _ratio(get(rough.get("sky-ra"), "heave_rms"), best)
+    add("heave_vs_best_passive_iso_rough_10",
+        "sky-ra heave RMS / best of passive-ride, passive-handling, iso-rough 10 km/h", r, "<= 0.95",
+        None if r is None else r <= 0.95)
+    return targets
+
+
+# --------------------------------------------------------------------------------------------
+# tables
+# --------------------------------------------------------------------------------------------
+def _fmt(v, digits=4) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    return f"{v:.{digits}g}"
+
+
+def _metric(run: dict | None, table: str, axis: str | None = None):
+    if run is None:
+        return None
+    v = run.get(TABLE_METRICS[table])
+    if axis is not None:
+        return None if v is None else v.get(axis)
+    return v
+
+
+def _ref(table, case, controller, axis=None):
+    v = reference_value(table, case, controller)
+    if axis is not None:
+        return None if v is None else v.get(axis)
+    return v
+
+
+def comparison_tables(results: dict[str, dict[str, dict]], controllers=CONTROLLERS) -> tuple[str, dict]:
+    """Markdown in the layout of [T] tables 5-11 (rows: cases; columns: controllers), each of
+    our cells followed by the reference's value in brackets, then the ratios to passive."""
+    ref = load_reference()
+    lines: list[str] = []
+    data: dict = {}
+    for table, title in ref["table_titles"].items():
+        axes = ("x", "y", "z") if TABLE_METRICS[table] in ("aw_cg", "aw_seat") else (None,)
+        for axis in axes:
+            label = title + (f" — {axis}" if axis else "")
+            lines += [f"### {label}", ""]
+            head = ["case"] + [f"{k}" for k in controllers] + [f"{k}/passive" for k in SEMI_ACTIVE]
+            lines.append("| " + " | ".join(head) + " |")
+            lines.append("|" + "---|" * len(head))
+            key = table + (f".{axis}" if axis else "")
+            data[key] = {}
+            for case in results:
+                runs = results[case]
+                row = [case]
+                data[key][case] = {}
+                for k in controllers:
+                    ours = _metric(runs.get(k), table, axis)
+                    theirs = _ref(table, case, k, axis) if k in REFERENCE_CONTROLLERS else None
+                    data[key][case][k] = {"ours": ours, "reference": theirs}
+                    row.append(_fmt(ours) + (f" ({_fmt(theirs)})" if k in REFERENCE_CONTROLLERS else ""))
+                for k in SEMI_ACTIVE:
+                    ours = _ratio(_metric(runs.get(k), table, axis), _metric(runs.get("passive"), table, axis))
+                    theirs = _ratio(_ref(table, case, k, axis), _ref(table, case, "passive", axis))
+                    data[key][case][f"{k}/passive"] = {"ours": ours, "reference": theirs}
+                    row.append(f"{_fmt(ours, 3)} ({_fmt(theirs, 3)})")
+                lines.append("| " + " | ".join(row) + " |")
+            lines.append("")
+    lines += ["### Wheel lift-off", "",
+              "| case | " + " | ".join(controllers) + " | [T] passive |", "|" + "---|" * (len(controllers) + 2)]
+    lifted = set(ref["wheel_lift_off_passive"])
+    for case, runs in results.items():
+        cells = [_fmt(runs[k]["lift_off"]) + (f" ({runs[k]['lift_off_s']:.2f} s)" if runs[k]["lift_off"] else "")
+                 if k in runs else "–" for k in controllers]
+        lines.append(f"| {case} | " + " | ".join(cells) + f" | {'yes' if case in lifted else 'no'} |")
+    lines.append("")
+    return "\n".join(lines), data
+
+
+def targets_markdown(targets: list[dict]) -> str:
+    lines = ["| target | value | limit | result |", "|---|---|---|---|"]
+    for t in targets:
+        verdict = "n/a" if t["pass"] is None else ("PASS" if t["pass"] else "FAIL")
+        lines.append(f"| {t['description']} | {_fmt(t['value'], 3)} | {t['limit']} | {verdict} |")
+    return "\n".join(lines)
+
+
+def bar_charts(results: dict[str, dict[str, dict]], out_dir: Path, controllers=CONTROLLERS) -> list[str]:
+    cases = list(results)
+    written = []
+    charts = [("heave_rms", None, "5_heave_rms_m_s2", "heave RMS [m/s²]"),
+              ("pitch_rms", None, "6_pitch_rms_rad_s2", "pitch RMS [rad/s²]"),
+              ("roll_rms", None, "7_roll_rms_rad_s2", "roll RMS [rad/s²]"),
+              ("aw_seat", "z", "9_iso2631_weighted_rms_seat_m_s2", "seat a_wz (Wk) [m/s²]"),
+              ("dtl_rms_max_kN", None, "10_worst_tire_load_rms_kN", "worst dynamic tire load RMS [kN]"),
+              ("rattlespace_max_pct", None, "11_worst_rattlespace_pct", "worst rattlespace [%]")]
+    for key, axis, table, ylabel in charts:
+        series = {}
+        for k in controllers:
+            vals = []
+            for c in cases:
+                run = results[c].get(k)
+                v = None if run is None else run.get(key)
+                vals.append(v.get(axis) if (axis and isinstance(v, dict)) else v)
+            series[k] = vals
+        reference = {k: [_ref(table, c, k, axis) for c in cases] for k in REFERENCE_CONTROLLERS}
+        name = f"bars_{key}{'_' + axis if axis else ''}.png"
+        report.bar_chart(f"{ylabel}: ours (bars) and [T] (black ticks)", cases, series, ylabel,
+                         out_dir / name, reference)
+        written.append(name)
+    return written
+
+
+def damper_curves(config, out_dir: Path) -> str:
+    """The passive dampers' force-velocity curves over the semi-active range ([T] figure 40)."""
+    from firmware_py.damper import DamperCharacteristic  # noqa: PLC0415
+    from plant_sim.passive import passive_damper  # noqa: PLC0415
+    v = np.linspace(-1.0, 1.0, 401)
+    semi = DamperCharacteristic.from_config(config.damper)
+    soft = np.array([semi.damper_force(semi.current_min_A, x) for x in v])
+    firm = np.array([semi.damper_force(semi.current_max_A, x) for x in v])
+    band = (np.minimum(soft, firm), np.maximum(soft, firm))
+    curves = {}
+    for name in ("passive", "passive-ride", "passive-handling"):
+        damper = passive_damper(config, name)
+        curves[name] = np.array([damper.force(x) for x in v])
+    report.damper_curve_plot(v, curves, out_dir / "damper_force_velocity.png", band)
+    return "damper_force_velocity.png"
+
+
+# --------------------------------------------------------------------------------------------
+# verbs
+# --------------------------------------------------------------------------------------------
+def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    targets = evaluate_targets(results)
+    md, table_data = comparison_tables(results, controllers)
+    charts = bar_charts(results, out_dir, controllers)
+    charts.append(damper_curves(config, out_dir))
+    ref = load_reference()
+    header = [f"# {meta['title']}", "",
+              f"Ours (this project's plant and controllers, seed {meta['seed']}, "
+              f"{meta['duration_note']}) with the reference's value in brackets: {ref['source']}.",
+              "Reference notes: " + " ".join(ref["notes"]), "",
+              "Settling time excluded from every metric: see each run's metrics.json (`settle_s`).", "",
+              "## Targets", "", targets_markdown(targets), ""]
+    text = "\n".join(header) + "\n## Tables\n\n" + md
+    result = {**meta, "targets": targets, "tables": table_data, "charts": charts,
+              "runs": {case: {k: results[case][k] for k in controllers if k in results[case]} for case in results},
+              "complete": all(k in results[c] for c in results for k in controllers)}
+    (out_dir / f"{meta['name']}.json").write_text(json.dumps(result, indent=1), "utf-8")
+    (out_dir / f"{meta['name']}.md").write_text(text, "utf-8")
+    result["markdown"] = text
+    return result
+
+
+def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1) -> dict:
+    duration = QUICK_DURATION_S if quick else None
+    results = run_matrix(config, [c.key for c in CASES], CONTROLLERS, out_dir, duration_s=duration,
+                         seed=seed, jobs=jobs, desc="compare")
+    meta = {"name": "compare", "title": "Comparison with [T] tables 5-11", "seed": seed, "quick": quick,
+            "duration_note": f"{QUICK_DURATION_S} s runs (--quick)" if quick else "each track's full duration"}
+    return _write_outputs(results, out_dir, config=config, controllers=CONTROLLERS, meta=meta)
+
+
+def demo_table(results: dict[str, dict[str, dict]]) -> str:
+    cols = [("heave_rms", None, "heave"), ("roll_rms", None, "roll"), ("pitch_rms", None, "pitch"),
+            ("aw_seat", "z", "seat a_wz"), ("dtl_rms_max_kN", None, "DTL max kN"),
+            ("lift_off", None, "lift-off"), ("rattlespace_max_pct", None, "rattle %")]
+    lines = []
+    for case, runs in results.items():
+        lines.append(f"{case}")
+        lines.append(f"  {'controller':<17}" + "".join(f"{name:>11}" for _, _, name in cols) + f"{'heave/pass':>11}")
+        base = runs.get("passive", {}).get("heave_rms")
+        for k in CONTROLLERS:
+            if k not in runs:
+                continue
+            cells = []
+            for key, axis, _ in cols:
+                v = runs[k][key]
+                v = v[axis] if axis else v
+                cells.append(f"{_fmt(v):>11}")
+            cells.append(f"{_fmt(_ratio(runs[k]['heave_rms'], base), 3):>11}")
+            lines.append(f"  {k:<17}" + "".join(cells))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def run_demo(config, out_dir: Path, *, jobs: int | None = None, seed: int = 1) -> dict:
+    results = run_matrix(config, list(DEMO_CASES), CONTROLLERS, out_dir, duration_s=DEMO_DURATION_S,
+                         seed=seed, jobs=jobs, desc="demo")
+    meta = {"name": "demo", "title": "Demo: passive vs sky-cg vs sky-ra", "seed": seed,
+            "duration_note": f"{DEMO_DURATION_S} s runs"}
+    result = _write_outputs(results, out_dir, config=config, controllers=CONTROLLERS, meta=meta)
+    table = demo_table(results) + "\n" + targets_markdown(result["targets"])
+    (out_dir / "demo.txt").write_text(table + "\n", "utf-8")
+    result["table"] = table
+    return result

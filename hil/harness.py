@@ -1,0 +1,262 @@
+"""Closed loop over a CAN bus: the plant simulator and the controller exchanging real frames.
+
+``run_closed_loop(config, controller, track, speed_kmh, duration_s, seed, bus=..., out_dir=...)``
+is the library function behind ``python -m hil run``; it returns the metrics dict and writes
+``metrics.json``, ``can.log`` (candump format, every frame in both directions) and ``report.png``
+into ``out_dir``.
+
+Buses:
+
+- ``virtual`` (default): plant and controller in this process, each with its own python-can
+  ``virtual`` bus object on one private channel (``preserve_timestamps=True``: a frame's timestamp
+  is the simulation time its sender stamped). Lockstep per control period P (10 ms), k = 0, 1, ...:
+
+      plant.advance(k P) ; plant.sensor_frames(k P) -> sent on the plant's bus
+      controller bus: receive, tap, FrameTrigger.feed(frame)   (runs every cycle T <= frame time)
+      FrameTrigger.advance_to((k + 1) P) -> cycle at (k + 1) P -> DAMPER_CMD, SUSP_STATUS sent on
+      the controller's bus with timestamp (k + 1) P
+      plant bus: receive, tap, plant.on_frame(msg)   (the plant applies the command at its time)
+
+  Nothing is called directly across the two sides: every value travels as an E2E-protected,
+  DBC-encoded frame. Deterministic: the same seed gives bit-identical metrics.json and can.log.
+- ``udp_multicast`` / ``socketcan``: plant and controller as separate processes
+  (``python -m plant_sim run ... --lockstep`` and ``python -m firmware_py run --trigger frame``,
+  or ``--trigger clock`` with ``--realtime``), this process only listens and logs. See
+  ``_run_separate_processes``.
+
+Passive controllers (``passive``, ``passive-ride``, ``passive-handling``) run the plant's passive
+damper and no controller: the plant's sensor frames are still on the bus (and in the log).
+
+Fault injection: ``tap`` (see ``hil.tap``) filters every frame on its way to the receiver, in both
+directions, in the virtual harness.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from firmware_py.types import ControlMode
+from hil import metrics as metrics_mod
+from hil.record import BusTrace, RunRecord, read_bus_trace
+from hil.tap import TO_CONTROLLER, TO_PLANT, Tap, TapCounter
+
+PASSIVE_CONTROLLERS = ("passive", "passive-ride", "passive-handling")
+ACTIVE_CONTROLLERS = ("sky-cg", "sky-ra")
+CONTROLLERS = PASSIVE_CONTROLLERS + ACTIVE_CONTROLLERS
+# Settling time excluded from every metric: the body settles from the static start and the
+# controller leaves INIT within a few cycles; 2 s is more than 3 time constants of the slowest
+# (0.9 Hz, zeta >= 0.2) body mode and of the ISO 2631 0.4 Hz band limit.
+DEFAULT_SETTLE_S = 2.0
+LOG_CHANNEL = "vcan0"   # channel name written into can.log (candump convention)
+_channel_ids = itertools.count()
+
+TIMING_BASIS_LOCKSTEP = (
+    "lockstep (virtual bus): cycles run at their nominal simulation times, so lateness and "
+    "overruns are zero by construction and the latency is the simulated sensor-to-command age; "
+    "wall-clock computation times are in timing_wallclock.json (not reproducible, kept out of "
+    "this file)")
+TIMING_BASIS_PROCESSES = (
+    "separate processes: lateness/overruns from SUSP_STATUS (CycleLatenessMax over "
+    "runtime.lateness_window_s, OverrunCount); latency from the receive timestamps in can.log")
+
+
+@dataclass
+class _Delivery:
+    """Frames in flight to one receiver, in delivery-time order (the tap may delay)."""
+    queue: list = field(default_factory=list)
+    seq: itertools.count = field(default_factory=itertools.count)
+
+    def push(self, msg: can.Message) -> None:
+        heapq.heappush(self.queue, (msg.timestamp, next(self.seq), msg))
+
+    def pop_due(self, t_s: float) -> list[can.Message]:
+        out = []
+        while self.queue and self.queue[0][0] <= t_s + 1e-12:
+            out.append(heapq.heappop(self.queue)[2])
+        return out
+
+
+def _receive_all(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while True:
+        msg = bus.recv(timeout=0.0)
+        if msg is None:
+            return out
+        out.append(msg)
+
+
+def _message(frame_id: int, data: bytes, t_s: float) -> can.Message:
+    return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=t_s,
+                       channel=LOG_CHANNEL)
+
+
+def _log_copy(msg: can.Message, *, is_rx: bool) -> can.Message:
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                       is_extended_id=msg.is_extended_id, is_error_frame=msg.is_error_frame,
+                       is_remote_frame=msg.is_remote_frame, dlc=msg.dlc, timestamp=msg.timestamp,
+                       channel=LOG_CHANNEL, is_rx=is_rx)
+
+
+def plant_damper_for(controller: str) -> str:
+    return "semi-active" if controller in ACTIVE_CONTROLLERS else controller
+
+
+def resolve_run(track: str, speed_kmh: float | None, duration_s: float | None, seed: int):
+    """(track object, speed, duration) with the track's defaults filled in."""
+    from plant_sim.tracks import TRACKS, make_track  # noqa: PLC0415
+    if track not in TRACKS:
+        raise ValueError(f"unknown track {track!r} (known: {', '.join(TRACKS)})")
+    speed = float(TRACKS[track].default_speed_kmh if speed_kmh is None else speed_kmh)
+    track_obj = make_track(track, seed, speed)
+    duration = float(track_obj.default_duration_s(speed) if duration_s is None else duration_s)
+    return track_obj, speed, duration
+
+
+def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None = None,
+                    duration_s: float | None = None, seed: int = 1, *, bus: str = "virtual",
+                    channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
+                    out_dir: Path | str, tap: Tap | None = None, write_report: bool = True) -> dict:
+    """One run; returns the metrics (also written to ``out_dir/metrics.json``)."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r} (known: {', '.join(CONTROLLERS)})")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
+    settle = DEFAULT_SETTLE_S if settle_s is None else float(settle_s)
+    settle = min(settle, duration / 2.0)
+    log_path = out_dir / "can.log"
+
+    if bus == "virtual":
+        if realtime:
+            raise ValueError("--realtime needs separate processes (--bus udp_multicast or socketcan)")
+        record, lockstep = _run_virtual(config, controller, track_obj, speed, duration, seed,
+                                        channel, log_path, tap)
+        timing_kwargs = {"timing_basis": TIMING_BASIS_LOCKSTEP,
+                         "cycle_lateness_s": lockstep["lateness_s"], "overruns": lockstep["overruns"]}
+        (out_dir / "timing_wallclock.json").write_text(json.dumps(lockstep["wallclock"], indent=1), "utf-8")
+    else:
+        from hil.processes import run_separate_processes  # noqa: PLC0415
+        if tap is not None:
+            raise ValueError("the fault-injection tap works on the virtual bus only")
+        record = run_separate_processes(config, controller, track, speed, duration, seed, bus=bus,
+                                        channel=channel, realtime=realtime, log_path=log_path,
+                                        out_dir=out_dir)
+        timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES}
+        lockstep = {}
+
+    trace = read_bus_trace(log_path)
+    result = metrics_mod.run_metrics(record, trace, controller=controller, track=track,
+                                     speed_kmh=speed, duration_s=duration, seed=seed,
+                                     settle_s=settle, **timing_kwargs)
+    result["bus"] = bus
+    if lockstep.get("tap") is not None:
+        result["tap"] = lockstep["tap"]
+    (out_dir / "metrics.json").write_text(json.dumps(result, indent=1, sort_keys=False) + "\n", "utf-8")
+    if write_report:
+        from hil.report import run_report  # noqa: PLC0415
+        run_report(record, trace, result, out_dir / "report.png")
+    return result
+
+
+def _run_virtual(config, controller: str, track_obj, speed: float, duration: float, seed: int,
+                 channel: str | None, log_path: Path, tap: Tap | None):
+    from firmware_py.runtime import ControllerCore  # noqa: PLC0415
+    from firmware_py.scheduler import FrameTrigger  # noqa: PLC0415
+    from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
+
+    period = float(config.runtime.period_s)
+    plant = VehiclePlant(config, track_obj, speed, seed, damper=plant_damper_for(controller))
+    active = controller in ACTIVE_CONTROLLERS
+    trigger = None
+    if active:
+        core = ControllerCore(config, mode=ControlMode.from_cli(controller))
+        trigger = FrameTrigger(core, period)
+    counter = TapCounter(tap) if tap is not None else None
+
+    channel = channel or f"hil-{os.getpid()}-{next(_channel_ids)}"
+    plant_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    ctrl_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) if active else None
+    writer = can.Logger(str(log_path))
+    to_ctrl, to_plant = _Delivery(), _Delivery()
+    lateness: list[float] = []
+    compute_s: list[float] = []
+    n_steps = int(round(duration / period))
+
+    def deliver_to_controller(t_now: float) -> None:
+        if ctrl_bus is None:
+            return
+        for msg in _receive_all(ctrl_bus):
+            for out in (counter(TO_CONTROLLER, msg, msg.timestamp) if counter else [msg]):
+                to_ctrl.push(out)
+        for msg in to_ctrl.pop_due(t_now):
+            writer.on_message_received(_log_copy(msg, is_rx=True))
+            t0 = time.perf_counter()
+            cycles = trigger.feed_message(msg)
+            if cycles:
+                compute_s.append(time.perf_counter() - t0)
+            send_cycles(cycles)
+
+    def send_cycles(cycles) -> None:
+        for t_cycle, frames in cycles:
+            lateness.append(0.0)
+            for frame_id, data in frames:
+                msg = _message(frame_id, data, t_cycle)
+                ctrl_bus.send(msg)
+                writer.on_message_received(_log_copy(msg, is_rx=False))
+
+    def deliver_to_plant(t_now: float) -> None:
+        for msg in _receive_all(plant_bus):
+            for out in (counter(TO_PLANT, msg, msg.timestamp) if counter else [msg]):
+                to_plant.push(out)
+        for msg in to_plant.pop_due(t_now):
+            plant.on_frame(msg)
+
+    try:
+        for k in range(n_steps):
+            t_cycle = k * period
+            t_next = (k + 1) * period
+            plant.advance(t_cycle)
+            for msg in plant.sensor_frames(t_cycle):
+                msg.channel = LOG_CHANNEL
+                plant_bus.send(msg)
+                if not active:
+                    writer.on_message_received(_log_copy(msg, is_rx=True))
+            if active:
+                deliver_to_controller(t_next)
+                t0 = time.perf_counter()
+                cycles = trigger.advance_to(t_next)
+                if cycles:
+                    compute_s.append(time.perf_counter() - t0)
+                send_cycles(cycles)
+                deliver_to_plant(t_next)
+        plant.advance(n_steps * period)
+    finally:
+        writer.stop()
+        plant_bus.shutdown()
+        if ctrl_bus is not None:
+            ctrl_bus.shutdown()
+
+    wall = {"note": "wall-clock time of the controller's cycle() in this process (lockstep: no "
+                    "real-time schedule, these are computation figures only)",
+            "cycles": len(compute_s)}
+    if compute_s:
+        arr = np.asarray(compute_s) * 1e3
+        wall.update({"compute_ms_p50": float(np.percentile(arr, 50)), "compute_ms_p99": float(np.percentile(arr, 99)),
+                     "compute_ms_max": float(arr.max())})
+    return record_from_plant(plant, config), {
+        "lateness_s": lateness, "overruns": 0, "wallclock": wall,
+        "tap": counter.summary() if counter else None}
+
+
+def record_from_plant(plant, config) -> RunRecord:
+    """The plant's recorder in the harness's normalised form."""
+    rec = plant.recorder
+    raise NotImplementedError(rec)

@@ -1,0 +1,78 @@
+"""Per-wheel kinematics of the plant: the direct linkage solver, tabulated once at start-up.
+
+Every per-wheel quantity depends on that wheel's own strut deflection only, so each axle's left
+corner is solved with ``firmware_py.kinematics.linkage.solve_corner`` at strut deflections
+``TABLE_STEP_M`` (0.25 mm) apart over the whole possible stroke (free stroke plus end-stop
+margin), and interpolated with not-a-knot cubic splines *in wheel travel* w (bump +), the plant's
+coordinate. Tabulated: strut deflection s(w), tire contact TC_x(w), TC_y(w) (TC_z = TC_z0 + w
+by the definition of wheel travel) and the instant centre IC_y(w), IC_z(w). The motion ratio is
+the spline's derivative ds/dw, so spring force and spring energy are exactly consistent.
+The right corner is the mirror image (y -> -y), as in the linkage module.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from firmware_py.kinematics.geometry import AxleGeometry, GeometryConfig
+from firmware_py.kinematics.linkage import solve_corner
+
+TABLE_STEP_M = 0.25e-3
+QUANTITIES = ("s", "tc_x", "tc_y", "ic_y", "ic_z")
+Q_S, Q_TCX, Q_TCY, Q_ICY, Q_ICZ = range(5)
+
+
+@dataclass(frozen=True)
+class AxleTable:
+    travel_nodes: np.ndarray   # w at the sampled deflections (increasing), m
+    coef: np.ndarray           # (len(QUANTITIES), 4, n - 1) piecewise-cubic coefficients
+    tc_design: tuple[float, float, float]
+    travel_at_bump_stop: float     # w where the strut reaches free_stroke_bump_m
+    travel_at_rebound_stop: float  # w where the strut reaches -free_stroke_rebound_m
+
+
+def _samples(axle: AxleGeometry) -> np.ndarray:
+    lo, hi = axle.deflection_min_m, axle.deflection_max_m
+    n = int(np.ceil((hi - lo) / TABLE_STEP_M)) + 1
+    return np.linspace(lo, hi, n)
+
+
+def build_axle_table(axle: AxleGeometry) -> AxleTable:
+    defl = _samples(axle)
+    poses = [solve_corner(axle, float(s), +1) for s in defl]
+    tc_z0 = solve_corner(axle, 0.0, +1).TC[2]
+    travel = np.array([p.TC[2] - tc_z0 for p in poses])
+    if np.any(np.diff(travel) <= 0.0):
+        raise ValueError("wheel travel is not monotonic in strut deflection: the linkage folds over")
+    values = np.array([defl, [p.TC[0] for p in poses], [p.TC[1] for p in poses],
+                       [p.IC[1] for p in poses], [p.IC[2] for p in poses]])
+    coef = np.stack([CubicSpline(travel, v).c for v in values])
+    design = solve_corner(axle, 0.0, +1).TC
+    to_travel = CubicSpline(defl, travel)
+    return AxleTable(travel_nodes=travel, coef=np.ascontiguousarray(coef), tc_design=tuple(design),
+                     travel_at_bump_stop=float(to_travel(axle.free_stroke_bump_m)),
+                     travel_at_rebound_stop=float(to_travel(-axle.free_stroke_rebound_m)))
+
+
+def build_tables(geometry: GeometryConfig) -> tuple[AxleTable, AxleTable]:
+    return build_axle_table(geometry.front), build_axle_table(geometry.rear)
+
+
+def evaluate(table: AxleTable, quantity: int, travel_m: float) -> tuple[float, float]:
+    """(value, d value / d travel) of one tabulated quantity (Python mirror of the kernel's
+    lookup; linear extrapolation from the end node outside the table)."""
+    x = table.travel_nodes
+    k = int(np.clip(np.searchsorted(x, travel_m) - 1, 0, len(x) - 2))
+    c = table.coef[quantity, :, k]
+    if travel_m < x[0] or travel_m > x[-1]:
+        edge = x[0] if travel_m < x[0] else x[-1]
+        k = 0 if travel_m < x[0] else len(x) - 2
+        c = table.coef[quantity, :, k]
+        d = edge - x[k]
+        v = ((c[0] * d + c[1]) * d + c[2]) * d + c[3]
+        g = (3 * c[0] * d + 2 * c[1]) * d + c[2]
+        return v + g * (travel_m - edge), g
+    d = travel_m - x[k]
+    return ((c[0] * d + c[1]) * d + c[2]) * d + c[3], (3 * c[0] * d + 2 * c[1]) * d + c[2]

@@ -1,0 +1,287 @@
+"""Test tracks of THEORY.md §8 as road profiles z(x) per wheel track (left, right).
+
+Every track is a pure function of the distance travelled x (m) along the road: the front axle
+reads ``profile(x)``, the rear axle the same profile ``wheelbase`` later (the vehicle does the
+delay). Random tracks are synthesised from the seed alone (numpy Generator), so a seed reproduces
+the road bit for bit. Every profile is exactly zero for x <= 0 and fades in smoothly (raised
+cosine over ``FADE_IN_M``) so the vehicle starts at its static equilibrium on a flat road.
+
+ISO 5008's smooth and rough tracks are not public: they are synthesised as ISO 8608 random roads
+(displacement PSD G(n) = G(n0) (n / n0)^-2, n0 = 0.1 cycle/m) of a stated class, with a
+frequency-dependent left/right coherence (long waves common to both tracks, short ones
+independent), as is usual for two-track road models.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+FADE_IN_M = 8.0
+# Wheelbase the natural-frequency tracks are designed for (THEORY.md §8: l = 3 m).
+_NF_WHEELBASE_M = 3.0
+
+# ISO 8608 class geometric-mean displacement PSD at n0 = 0.1 cycle/m (m^3), A ... H.
+ISO8608_GD_N0 = {c: 16e-6 * 4.0 ** k for k, c in enumerate("ABCDEFGH")}
+ISO8608_N0 = 0.1
+# Spatial band synthesised: 0.01 ... 10 cycle/m (100 m ... 0.1 m wavelength); shorter waves are
+# filtered by the tire contact patch, longer ones are far below the body modes at these speeds.
+_N_MIN, _N_MAX = 0.01, 10.0
+_GRID_DX_M = 0.02
+# Left/right coherence gamma(n) = exp(-n / n_c): waves longer than ~10 m are common to both
+# tracks, waves shorter than the track width (2.4 m) essentially independent.
+COHERENCE_N_C = 0.15
+
+
+@dataclass(frozen=True)
+class TrackSpec:
+    name: str
+    default_speed_kmh: float
+    description: str
+    length_m: float
+    builder: Callable[["TrackSpec", np.random.Generator], tuple[np.ndarray, np.ndarray, float]] = field(repr=False)
+
+
+class Track:
+    """A sampled two-track profile with C1-smooth (cubic Hermite) evaluation."""
+
+    def __init__(self, name: str, x0: float, dx: float, left: np.ndarray, right: np.ndarray,
+                 length_m: float, speed_kmh: float, description: str):
+        self.name, self.description = name, description
+        self.length_m = float(length_m)
+        self.speed_kmh = float(speed_kmh)
+        self._x0, self._dx = float(x0), float(dx)
+        self._z = np.stack([np.asarray(left, float), np.asarray(right, float)])
+        # Slopes by central differences (one-sided at the ends) for the Hermite interpolant.
+        self._dz = np.gradient(self._z, self._dx, axis=1)
+
+    @property
+    def speed_m_per_s(self) -> float:
+        return self.speed_kmh / 3.6
+
+    def default_duration_s(self, speed_kmh: float | None = None) -> float:
+        """Time for the whole track to pass under both axles (rear axle 3 m behind)."""
+        v = (self.speed_kmh if speed_kmh is None else speed_kmh) / 3.6
+        return (self.length_m + _NF_WHEELBASE_M) / v
+
+    def _locate(self, x: np.ndarray):
+        u = (np.asarray(x, float) - self._x0) / self._dx
+        n = self._z.shape[1]
+        k = np.clip(np.floor(u).astype(np.int64), 0, n - 2)
+        t = np.clip(u - k, 0.0, 1.0)
+        return k, t
+
+    def profile(self, x_m) -> tuple[np.ndarray, np.ndarray]:
+        """(z_left, z_right) in m at road distance x (scalar or array). Zero before the start,
+        and held flat past the end."""
+        k, t = self._locate(x_m)
+        h00 = (1 + 2 * t) * (1 - t) ** 2
+        h10 = t * (1 - t) ** 2
+        h01 = t * t * (3 - 2 * t)
+        h11 = t * t * (t - 1)
+        z, dz, d = self._z, self._dz, self._dx
+        out = h00 * z[:, k] + h10 * d * dz[:, k] + h01 * z[:, k + 1] + h11 * d * dz[:, k + 1]
+        before = np.asarray(x_m) <= self._x0
+        out = np.where(before, 0.0, out)
+        return out[0], out[1]
+
+    def dprofile(self, x_m) -> tuple[np.ndarray, np.ndarray]:
+        """(dz_left/dx, dz_right/dx): the road slope; vertical road speed = slope x vehicle speed."""
+        k, t = self._locate(x_m)
+        d = self._dx
+        g00 = 6 * t * t - 6 * t
+        g10 = 3 * t * t - 4 * t + 1
+        g01 = -g00
+        g11 = 3 * t * t - 2 * t
+        z, dz = self._z, self._dz
+        out = (g00 * z[:, k] + g01 * z[:, k + 1]) / d + g10 * dz[:, k] + g11 * dz[:, k + 1]
+        u = (np.asarray(x_m, float) - self._x0) / d
+        outside = (u <= 0.0) | (u >= z.shape[1] - 1)
+        out = np.where(outside, 0.0, out)
+        return out[0], out[1]
+
+
+def _grid(length_m: float) -> np.ndarray:
+    n = int(math.ceil(length_m / _GRID_DX_M)) + 1
+    return np.arange(n) * _GRID_DX_M
+
+
+def _fade(x: np.ndarray) -> np.ndarray:
+    """Raised-cosine fade-in: 0 with zero slope at x = 0, 1 from FADE_IN_M on."""
+    u = np.clip(x / FADE_IN_M, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(math.pi * u)
+
+
+def iso8608_pair(gd_n0: float, length_m: float, rng: np.random.Generator,
+                 coherence_n_c: float = COHERENCE_N_C) -> tuple[np.ndarray, np.ndarray]:
+    """Two-track ISO 8608 road by harmonic superposition (inverse FFT) on the track grid.
+
+    Each spatial frequency n_k gets amplitude sqrt(2 G(n_k) dn) and a random phase; the right
+    track shares the left's phase component with weight gamma(n) and adds an independent one with
+    weight sqrt(1 - gamma^2), so its PSD is the same and the coherence is gamma^2.
+    """
+    x = _grid(length_m)
+    n_fft = 1 << int(math.ceil(math.log2(len(x))))
+    dn = 1.0 / (n_fft * _GRID_DX_M)
+    n = np.arange(n_fft // 2 + 1) * dn
+    band = (n >= _N_MIN) & (n <= _N_MAX)
+    psd = np.zeros_like(n)
+    psd[band] = gd_n0 * (n[band] / ISO8608_N0) ** -2.0
+    amp = np.sqrt(2.0 * psd * dn)
+    phase_common = rng.uniform(0.0, 2 * math.pi, n.size)
+    phase_own = rng.uniform(0.0, 2 * math.pi, n.size)
+    gamma = np.exp(-n / coherence_n_c)
+    left_c = amp * np.exp(1j * phase_common)
+    right_c = amp * (gamma * np.exp(1j * phase_common) + np.sqrt(1 - gamma ** 2) * np.exp(1j * phase_own))
+    # irfft of c_k * N / 2 gives sum_k |c_k| cos(2 pi n_k x + phase_k)
+    left = np.fft.irfft(left_c * n_fft / 2.0, n_fft)[: len(x)]
+    right = np.fft.irfft(right_c * n_fft / 2.0, n_fft)[: len(x)]
+    fade = _fade(x)
+    return (left - left[0]) * fade, (right - right[0]) * fade
+
+
+def _iso_builder(cls: str):
+    def build(spec: TrackSpec, rng: np.random.Generator):
+        left, right = iso8608_pair(ISO8608_GD_N0[cls], spec.length_m, rng)
+        return left, right, _GRID_DX_M
+    return build
+
+
+# Washboard [T §8]: f_k = 2^(k/3) * 0.25 Hz, k = 0..15 (0.25 ... 8 Hz) at 10 km/h.
+WASHBOARD_F0_HZ = 0.25
+WASHBOARD_COUNT = 16
+WASHBOARD_SPEED_KMH = 10.0
+# Each sinusoid has the same vertical road velocity amplitude (A_k = V / (2 pi f_k)), so no band
+# dominates the excitation: 10 mm at 1 Hz, 40 mm at 0.25 Hz, 1.25 mm at 8 Hz.
+WASHBOARD_AMPLITUDE_AT_1HZ_M = 0.010
+
+
+def _washboard_builder(antisymmetric: bool):
+    def build(spec: TrackSpec, rng: np.random.Generator):
+        x = _grid(spec.length_m)
+        v = WASHBOARD_SPEED_KMH / 3.6
+        phases = rng.uniform(0.0, 2 * math.pi, WASHBOARD_COUNT)
+        left = np.zeros_like(x)
+        right = np.zeros_like(x)
+        for k in range(WASHBOARD_COUNT):
+            f = WASHBOARD_F0_HZ * 2.0 ** (k / 3.0)
+            amp = WASHBOARD_AMPLITUDE_AT_1HZ_M / f
+            wavenumber = 2 * math.pi * f / v
+            left += amp * np.sin(wavenumber * x + phases[k])
+            right += amp * np.sin(wavenumber * x + phases[k] + (math.pi if antisymmetric else 0.0))
+        fade = _fade(x)
+        return (left - left[0]) * fade, (right - right[0]) * fade, _GRID_DX_M
+    return build
+
+
+@dataclass(frozen=True)
+class NaturalFrequencyTrack:
+    frequency_hz: float
+    wavelength_m: float
+    amplitude_m: float
+    antisymmetric: bool
+
+    @property
+    def speed_kmh(self) -> float:
+        return self.frequency_hz * self.wavelength_m * 3.6
+
+
+# THEORY.md §8 table; amplitudes are ours (heave/pitch/roll: 15 mm long waves; wheel hop: 5 mm
+# short waves, whose 0.5 m wavelength is still far longer than the tire contact).
+NF_TRACKS = {
+    "nf-heave": NaturalFrequencyTrack(0.94, 3.0, 0.015, False),
+    "nf-pitch": NaturalFrequencyTrack(0.87, 2.0, 0.015, False),
+    "nf-roll": NaturalFrequencyTrack(1.33, 3.0, 0.015, True),
+    "nf-wheelhop": NaturalFrequencyTrack(8.95, 0.5, 0.005, False),
+}
+
+
+def _nf_builder(nf: NaturalFrequencyTrack):
+    def build(spec: TrackSpec, rng: np.random.Generator):
+        x = _grid(spec.length_m)
+        wave = nf.amplitude_m * np.sin(2 * math.pi * x / nf.wavelength_m) * _fade(x)
+        return wave, (-wave if nf.antisymmetric else wave.copy()), _GRID_DX_M
+    return build
+
+
+# Single obstacle [T §8] at 8 km/h: a (1 - cos) bump 100 mm high and 1.0 m long, 10 m after the
+# start, on both tracks (sym) or on the left track only (asym).
+BUMP_HEIGHT_M = 0.10
+BUMP_LENGTH_M = 1.0
+BUMP_START_M = 10.0
+
+
+def _bump_builder(both: bool):
+    def build(spec: TrackSpec, rng: np.random.Generator):
+        x = _grid(spec.length_m)
+        u = (x - BUMP_START_M) / BUMP_LENGTH_M
+        inside = (u >= 0.0) & (u <= 1.0)
+        bump = np.where(inside, 0.5 * BUMP_HEIGHT_M * (1 - np.cos(2 * math.pi * np.clip(u, 0, 1))), 0.0)
+        return bump, (bump.copy() if both else np.zeros_like(bump)), _GRID_DX_M
+    return build
+
+
+# ISO 5008 stand-ins: classes chosen so the passive vehicle's heave r.m.s. is of the order of
+# the reference's table (see plant_sim/PARAMETERS.md for the measured values).
+ISO_SMOOTH_CLASS = "B"
+ISO_ROUGH_CLASS = "D"
+
+
+def _specs() -> dict[str, TrackSpec]:
+    specs = [
+        TrackSpec("iso-smooth", 10.0, f"ISO 5008 smooth-track stand-in: ISO 8608 class {ISO_SMOOTH_CLASS}, "
+                  "200 m, left/right coherence exp(-n/0.15)", 200.0, _iso_builder(ISO_SMOOTH_CLASS)),
+        TrackSpec("iso-rough", 10.0, f"ISO 5008 rough-track stand-in: ISO 8608 class {ISO_ROUGH_CLASS}, "
+                  "100 m, left/right coherence exp(-n/0.15)", 100.0, _iso_builder(ISO_ROUGH_CLASS)),
+        TrackSpec("washboard-sym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 10 mm/f[Hz], "
+                  "left = right", 120.0, _washboard_builder(False)),
+        TrackSpec("washboard-asym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 10 mm/f[Hz], "
+                  "right shifted by pi", 120.0, _washboard_builder(True)),
+    ]
+    for name, nf in NF_TRACKS.items():
+        kind = "antisymmetric" if nf.antisymmetric else "symmetric"
+        specs.append(TrackSpec(name, nf.speed_kmh, f"{kind} sine, wavelength {nf.wavelength_m} m, amplitude "
+                               f"{nf.amplitude_m * 1e3:.0f} mm: {nf.frequency_hz} Hz at {nf.speed_kmh / 3.6:.2f} m/s",
+                               max(40.0, 30 * nf.wavelength_m), _nf_builder(nf)))
+    specs.append(TrackSpec("bump-sym", 8.0, f"(1-cos) bump {BUMP_HEIGHT_M * 1e3:.0f} mm x {BUMP_LENGTH_M} m "
+                           "on both tracks at 10 m", 30.0, _bump_builder(True)))
+    specs.append(TrackSpec("bump-asym", 8.0, f"(1-cos) bump {BUMP_HEIGHT_M * 1e3:.0f} mm x {BUMP_LENGTH_M} m "
+                           "on the left track at 10 m", 30.0, _bump_builder(False)))
+    for cls in "ABCDEFGH":
+        specs.append(TrackSpec(f"iso8608-{cls}", 10.0, f"ISO 8608 class {cls} random road, "
+                               f"G(0.1/m) = {ISO8608_GD_N0[cls] * 1e6:.0f}e-6 m^3, 100 m", 100.0, _iso_builder(cls)))
+    return {s.name: s for s in specs}
+
+
+TRACKS: dict[str, TrackSpec] = _specs()
+
+
+def make_track(name: str, seed: int = 0, speed_kmh: float | None = None) -> Track:
+    """The named track, reproducible from ``seed``; ``speed_kmh`` defaults to the track's own."""
+    try:
+        spec = TRACKS[name]
+    except KeyError:
+        raise ValueError(f"unknown track {name!r} (known: {', '.join(TRACKS)})") from None
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _stable_hash(name)]))
+    left, right, dx = spec.builder(spec, rng)
+    speed = spec.default_speed_kmh if speed_kmh is None else float(speed_kmh)
+    return Track(name, 0.0, dx, left, right, spec.length_m, speed, spec.description)
+
+
+def make_step_track(height_m: float, at_m: float = 5.0, length_m: float = 20.0, ramp_m: float = 0.05,
+                    right: bool = True) -> Track:
+    """A road step (a smoothed ramp over ``ramp_m``) for tests and drop/impact studies; a negative
+    height is a drop. On both tracks unless ``right`` is False."""
+    x = _grid(length_m)
+    u = np.clip((x - at_m) / ramp_m, 0.0, 1.0)
+    z = height_m * (u * u * (3 - 2 * u))
+    return Track(f"step{height_m * 1e3:+.0f}mm", 0.0, _GRID_DX_M, z, z.copy() if right else np.zeros_like(z),
+                 length_m, 10.0, f"step of {height_m * 1e3:.0f} mm at {at_m} m")
+
+
+def _stable_hash(name: str) -> int:
+    # Python's hash() is salted per process; the seed must not depend on it.
+    return int.from_bytes(hashlib.sha256(name.encode("utf-8")).digest()[:8], "little")

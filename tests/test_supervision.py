@@ -1,0 +1,363 @@
+"""Supervision faults, state transitions and recovery, on synthetic timestamps (FrameTrigger)."""
+from __future__ import annotations
+
+import pytest
+
+from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
+                               SUSP_STATUS, FrameDecoder)
+from firmware_py.runtime import ControllerCore, Fault
+from firmware_py.scheduler import FrameTrigger
+from firmware_py.types import ControllerState as S
+from firmware_py.types import ControlMode
+from test_runtime_support import PERIOD_S, ScriptedLaw, SensorStream, make_config, run_cycles
+
+DECODER = FrameDecoder()
+EPS = 1e-9
+
+
+def setup(law=None, mode=None, **supervision):
+    cfg = make_config(**supervision)
+    core = ControllerCore(cfg, mode, control_law=law)
+    return cfg, core, FrameTrigger(core, PERIOD_S), SensorStream(seed=11)
+
+
+def status_of(frames):
+    (cmd_id, cmd), (st_id, st) = frames
+    assert (cmd_id, st_id) == (DAMPER_CMD, SUSP_STATUS)
+    return DECODER.decode(cmd_id, cmd), DECODER.decode(st_id, st)
+
+
+def states(results):
+    return [status_of(frames)[1]["State"] for _, frames in results]
+
+
+def transitions_to(core, state):
+    return [tr for tr in core.transitions if tr.to_state == state]
+
+
+def currents(frames):
+    cmd, _ = status_of(frames)
+    return [cmd[f"Current_{c}"] for c in ("FL", "FR", "RL", "RR")]
+
+
+# ------------------------------------------------------------------------------------------------
+def test_init_until_every_essential_frame_then_active():
+    _, core, trig, stream = setup()
+    stream.drop = {"IMU_RATE"}
+    results = run_cycles(trig, stream, 0, 20)
+    assert set(states(results)) == {S.INIT}
+    stream.drop = set()
+    results = run_cycles(trig, stream, 20, 22)
+    assert states(results)[-1] == S.ACTIVE
+    assert [(tr.from_state, tr.to_state) for tr in core.transitions] == [(S.INIT, S.ACTIVE)]
+    # No debounce in INIT: the first cycle after all three frames arrived leaves it.
+    assert core.transitions[0].t_s == pytest.approx(21 * PERIOD_S)
+
+
+@pytest.mark.parametrize("frame_name, flag", [("STRUT_POS", "FaultStrutTimeout"),
+                                              ("IMU_ACCEL", "FaultImuTimeout"),
+                                              ("IMU_RATE", "FaultImuTimeout")])
+def test_timeout_after_three_missing_frames_goes_safe_in_that_cycle_and_recovers(frame_name, flag):
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 50)
+    assert core.state == S.ACTIVE
+    # Two missing frames: not lost yet.
+    stream.drop = {frame_name}
+    res = run_cycles(trig, stream, 50, 52)
+    stream.drop = set()
+    res += run_cycles(trig, stream, 52, 60)
+    assert set(states(res)) == {S.ACTIVE}
+    # Three missing frames: lost at the first cycle more than 30 ms after the last frame.
+    stream.drop = {frame_name}
+    res = run_cycles(trig, stream, 60, 63)
+    stream.drop = set()
+    res += run_cycles(trig, stream, 63, 200)
+    last_frame_t = 59 * PERIOD_S + stream.phase_s
+    t_safe = transitions_to(core, S.SAFE)[0].t_s
+    assert t_safe == pytest.approx(63 * PERIOD_S)
+    assert 0.030 < t_safe - last_frame_t <= 0.040
+    by_t = {round(t, 6): frames for t, frames in res}
+    cmd, status = status_of(by_t[round(t_safe, 6)])
+    assert status["State"] == S.SAFE and status[flag] == 1
+    assert all(c == pytest.approx(cfg.damper.fail_safe_current_A) for c in currents(by_t[round(t_safe, 6)]))
+    # Recovery: 0.5 s after the last cycle that saw the frame lost (the one before its return).
+    t_back = transitions_to(core, S.ACTIVE)[-1].t_s
+    last_lost_cycle = 63 * PERIOD_S
+    assert t_back - last_lost_cycle == pytest.approx(cfg.supervision.recovery_debounce_s, abs=PERIOD_S + EPS)
+    assert t_back - last_lost_cycle >= cfg.supervision.recovery_debounce_s - EPS
+    assert core.stats.timeouts[stream.encoder._messages[frame_name].frame_id] == 1
+
+
+def test_one_strut_out_of_range_degrades_two_go_safe():
+    law = ScriptedLaw(current_A=2.0)
+    cfg, core, trig, stream = setup(law)
+    run_cycles(trig, stream, 0, 30)
+    assert core.state == S.ACTIVE
+    stream.override = {"StrutDefl_RL": 201.0}
+    res = run_cycles(trig, stream, 30, 32)
+    assert core.state == S.DEGRADED
+    cmd_currents = currents(res[-1][1])
+    assert cmd_currents[2] == pytest.approx(cfg.damper.fail_safe_current_A)
+    assert cmd_currents[0] == cmd_currents[1] == cmd_currents[3] == pytest.approx(2.0)
+    assert law.steps[-1][1] == [True, True, False, True]
+    assert status_of(res[-1][1])[1]["FaultRange"] == 1
+    assert core.stats.plausibility["range"] >= 1
+    stream.override = {"StrutDefl_RL": 201.0, "StrutDefl_FR": -201.0}
+    res = run_cycles(trig, stream, 32, 33)
+    assert core.state == S.SAFE
+    assert "2 struts invalid" in core.transitions[-1].cause
+    assert currents(res[-1][1]) == [pytest.approx(cfg.damper.fail_safe_current_A)] * 4
+
+
+def test_degraded_recovers_after_debounce():
+    law = ScriptedLaw()
+    cfg, core, trig, stream = setup(law)
+    run_cycles(trig, stream, 0, 30)
+    stream.override = {"StrutDefl_FL": 203.0}
+    run_cycles(trig, stream, 30, 31)
+    stream.override = {}
+    t_fault = 30 * PERIOD_S + stream.phase_s
+    run_cycles(trig, stream, 31, 120)
+    assert [tr.to_state for tr in core.transitions] == [S.ACTIVE, S.DEGRADED, S.ACTIVE]
+    dt = core.transitions[-1].t_s - t_fault
+    assert cfg.supervision.recovery_debounce_s - EPS <= dt < cfg.supervision.recovery_debounce_s + PERIOD_S
+
+
+def test_imu_out_of_range_goes_safe():
+    _, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 30)
+    stream.override = {"AccelZ": 32.5}
+    run_cycles(trig, stream, 30, 32)
+    assert core.state == S.SAFE
+    assert "AccelZ range" in transitions_to(core, S.SAFE)[0].cause
+
+
+def test_saturation_is_its_own_kind():
+    # With the plausible limit at the DBC limit, only the saturation check can catch 204.7 mm.
+    _, core, trig, stream = setup(strut_defl_limit_mm=204.7)
+    run_cycles(trig, stream, 0, 30)
+    stream.override = {"StrutDefl_FR": 204.7}
+    run_cycles(trig, stream, 30, 32)
+    assert core.state == S.DEGRADED
+    assert core.stats.plausibility_by_signal[("StrutDefl_FR", "saturation")] == 2
+    assert core.stats.plausibility["range"] == 0
+
+
+def test_rate_of_change_beyond_physical_is_implausible():
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 30)
+    # 60 mm in 10 ms = 6 m/s, above strut_rate_max (5 m/s); the value itself is in range.
+    base = stream.signals(30)["STRUT_POS"]["StrutDefl_RR"]
+    stream.override = {"StrutDefl_RR": base + 60.0}
+    run_cycles(trig, stream, 30, 31)
+    assert core.state == S.DEGRADED
+    assert core.stats.plausibility_by_signal[("StrutDefl_RR", "rate")] >= 1
+    # A change just inside the limit is fine.
+    _, core2, trig2, stream2 = setup()
+    run_cycles(trig2, stream2, 0, 30)
+    limit_mm = cfg.supervision.strut_rate_max_mm_per_s * PERIOD_S
+    prev = stream2.signals(29)  # advances the rng; values of cycle 29 are recomputed below
+    del prev
+    stream2b = SensorStream(seed=11)
+    values = [stream2b.signals(k)["STRUT_POS"]["StrutDefl_RR"] for k in range(30)]
+    stream2.override = {"StrutDefl_RR": round(values[29], 1) + limit_mm - 0.5}
+    _, core3, trig3, stream3 = setup()
+    run_cycles(trig3, stream3, 0, 30)
+    stream3.override = {"StrutDefl_RR": round(values[29], 1) + limit_mm - 0.5}
+    run_cycles(trig3, stream3, 30, 31)
+    assert core3.state == S.ACTIVE
+
+
+def test_stuck_value_while_others_move_and_not_when_all_rest():
+    _, core, trig, stream = setup(stuck_cycles=20)
+    run_cycles(trig, stream, 0, 30)
+    stream.override = {"PitchRate": 0.0123}
+    res = run_cycles(trig, stream, 30, 48)
+    assert set(states(res)) == {S.ACTIVE}          # 18 identical samples: not yet
+    run_cycles(trig, stream, 48, 52)
+    assert core.state == S.SAFE                     # an IMU signal: essential
+    assert core.stats.plausibility_by_signal[("PitchRate", "stuck")] >= 1
+    # Everything frozen (vehicle at rest, noise-free): no sensor is singled out as stuck.
+    _, core2, trig2, stream2 = setup(stuck_cycles=20)
+    frozen = stream2.signals(0)
+    stream2.override = {k: v for signals in frozen.values() for k, v in signals.items()}
+    run_cycles(trig2, stream2, 0, 100)
+    assert core2.state == S.ACTIVE
+    assert not core2.stats.plausibility
+
+
+def test_yaw_rate_is_not_stuck_checked_by_default():
+    _, core, trig, stream = setup(stuck_cycles=20)
+    stream.override = {"YawRate": 0.0}
+    run_cycles(trig, stream, 0, 100)
+    assert core.state == S.ACTIVE
+
+
+def test_e2e_wrong_crc_length_repeat_and_jump_are_discarded_and_counted():
+    _, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    fid, data, t = stream.frames(20)[0]
+    assert fid == STRUT_POS
+    bad = bytes([data[0] ^ 0xFF]) + data[1:]
+    trig.feed(fid, bad, t)
+    trig.feed(fid, data[:7], t)
+    trig.feed(fid, data, t)          # accepted
+    trig.feed(fid, data, t + 0.001)  # repeated
+    e2e = core.stats.e2e[STRUT_POS]
+    assert (e2e.wrong_crc, e2e.wrong_length, e2e.repeated) == (1, 1, 1)
+    # Skip three frames of the sender: counter jump -> discarded, 3 lost.
+    for k in range(21, 24):
+        stream.frames(k)
+    for frame_id, d, tk in stream.frames(24):
+        trig.feed(frame_id, d, tk)
+    assert e2e.wrong_sequence == 1 and e2e.lost == 3
+    assert core.stats.frames_in[STRUT_POS] == 25 + 3
+    assert core.stats.frames_accepted[STRUT_POS] == 21
+    res = trig.advance_to(0.251)
+    assert status_of(res[-1][1])[1]["FaultE2E"] == 1
+
+
+def test_persisting_e2e_errors_go_safe_while_deadlines_hold():
+    _, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 30)
+    # Every IMU_RATE frame arrives twice: the frame never times out, but half are repeats.
+    for k in range(30, 45):
+        for frame_id, data, t in stream.frames(k):
+            trig.feed(frame_id, data, t)
+            if frame_id == IMU_RATE:
+                trig.feed(frame_id, data, t + 0.0005)
+    assert core.state == S.SAFE
+    assert "IMU_RATE E2E errors persisting" in transitions_to(core, S.SAFE)[0].cause
+    assert not core.supervisor.frames[IMU_RATE].lost
+    run_cycles(trig, stream, 45, 150)
+    assert core.state == S.ACTIVE
+
+
+def test_unknown_extended_remote_ids_are_counted_never_decoded():
+    _, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    trig.feed(0x7FF, bytes(8), 0.201)
+    trig.feed(DAMPER_CMD, bytes(8), 0.202)           # a frame SUSP sends, not one it receives
+    trig.feed(STRUT_POS, bytes(8), 0.203, is_extended=True)
+    trig.feed(STRUT_POS, b"", 0.204, is_remote=True)
+    run_cycles(trig, stream, 21, 40)
+    st = core.stats
+    assert st.ignored_ids == {0x7FF: 1, DAMPER_CMD: 1}
+    assert (st.extended_frames, st.remote_frames) == (1, 1)
+    assert core.state == S.ACTIVE
+    assert st.e2e[STRUT_POS].wrong_crc == 0
+
+
+def test_error_frame_raises_bus_error_safe_then_recovers():
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    trig.feed(0, b"", 0.2055, is_error_frame=True)
+    res = run_cycles(trig, stream, 21, 23)
+    assert core.state == S.SAFE
+    assert status_of(res[0][1])[1]["FaultBusError"] == 1
+    assert core.stats.error_frames == 1
+    run_cycles(trig, stream, 23, 100)
+    assert core.state == S.ACTIVE
+    dt = core.transitions[-1].t_s - transitions_to(core, S.SAFE)[0].t_s
+    assert cfg.supervision.recovery_debounce_s - EPS <= dt < cfg.supervision.recovery_debounce_s + PERIOD_S
+
+
+def test_mode_request_switches_next_cycle_invalid_and_lost_keep_mode():
+    law = ScriptedLaw()
+    _, core, trig, stream = setup(law, mode=ControlMode.SKYHOOK_CG)
+    run_cycles(trig, stream, 0, 15)
+    assert core.active_mode == ControlMode.SKYHOOK_CG     # absent: the constructor's mode
+    stream.mode_req = int(ControlMode.SKYHOOK_RA)
+    res = run_cycles(trig, stream, 15, 22)                # ModeReq at k = 20 (t = 0.202)
+    by_t = {round(t, 6): status_of(f)[1]["ActiveMode"] for t, f in res}
+    assert by_t[0.20] == ControlMode.SKYHOOK_CG and by_t[0.21] == ControlMode.SKYHOOK_RA
+    stream.mode_req = 7
+    res = run_cycles(trig, stream, 22, 42)
+    assert core.active_mode == ControlMode.SKYHOOK_RA
+    assert core.stats.mode_req_invalid == 2
+    assert status_of(res[-1][1])[1]["FaultRange"] == 1
+    assert core.state == S.ACTIVE                         # an invalid request is not a sensor fault
+    stream.mode_req = None
+    res = run_cycles(trig, stream, 42, 80)                # SUSP_MODE_REQ times out after 300 ms
+    assert core.stats.mode_req_lost == 1
+    assert core.active_mode == ControlMode.SKYHOOK_RA
+    assert status_of(res[-1][1])[1]["FaultRange"] == 0
+    assert core.faults & Fault.MODE_REQ_TIMEOUT
+
+
+def test_mode_safe_requested_runs_fail_safe_in_state_active():
+    law = ScriptedLaw(current_A=2.5)
+    cfg, core, trig, stream = setup(law)
+    stream.mode_req = int(ControlMode.SAFE)
+    res = run_cycles(trig, stream, 0, 40)
+    cmd, status = status_of(res[-1][1])
+    assert status["State"] == S.ACTIVE and status["ActiveMode"] == ControlMode.SAFE
+    assert currents(res[-1][1]) == [pytest.approx(cfg.damper.fail_safe_current_A)] * 4
+    assert law.observed > 0                               # filters kept warm
+
+
+def test_without_control_law_modes_are_unavailable_and_safe_behaviour_runs():
+    cfg = make_config()
+    core = ControllerCore(cfg, ControlMode.SKYHOOK_RA, control_law=None)
+    trig, stream = FrameTrigger(core, PERIOD_S), SensorStream(seed=2)
+    res = run_cycles(trig, stream, 0, 30)
+    cmd, status = status_of(res[-1][1])
+    assert status["State"] == S.ACTIVE and status["ActiveMode"] == ControlMode.SAFE
+    assert core.requested_mode == ControlMode.SKYHOOK_RA
+    assert core.faults & Fault.MODE_UNAVAILABLE
+    assert currents(res[-1][1]) == [pytest.approx(cfg.damper.fail_safe_current_A)] * 4
+
+
+def test_kinematics_not_ok_degrades_with_the_laws_output():
+    law = ScriptedLaw(current_A=1.7)
+    _, core, trig, stream = setup(law)
+    run_cycles(trig, stream, 0, 20)
+    law.output.kinematics_ok = False
+    res = run_cycles(trig, stream, 20, 22)
+    assert core.state == S.DEGRADED
+    assert status_of(res[-1][1])[1]["FaultKinematics"] == 1
+    assert currents(res[-1][1]) == [pytest.approx(1.7)] * 4
+    law.output.kinematics_ok = True
+    run_cycles(trig, stream, 22, 90)
+    assert core.state == S.ACTIVE and not core.faults & Fault.KINEMATICS
+
+
+def test_control_law_exception_goes_safe():
+    law = ScriptedLaw()
+    cfg, core, trig, stream = setup(law)
+    run_cycles(trig, stream, 0, 20)
+    law.raise_error = True
+    res = run_cycles(trig, stream, 20, 21)
+    assert core.state == S.SAFE
+    assert currents(res[-1][1]) == [pytest.approx(cfg.damper.fail_safe_current_A)] * 4
+    law.raise_error = False
+    run_cycles(trig, stream, 21, 100)
+    assert core.state == S.ACTIVE
+    assert law.resets >= 2   # at the start and after the gap
+
+
+def test_overruns_flag_count_saturate_and_persisting_overruns_go_safe():
+    cfg = make_config()
+    core = ControllerCore(cfg, control_law=None)
+    stream = SensorStream(seed=5)
+
+    def cycle(k, **kw):
+        for fid, data, t in stream.frames(k - 1):
+            core.on_frame(fid, data, t)
+        return status_of(core.cycle(k * PERIOD_S, **kw))[1]
+
+    for k in range(1, 20):
+        cycle(k)
+    status = cycle(20, lateness_s=0.012, overrun=True)
+    assert status["FaultOverrun"] == 1 and status["OverrunCount"] == 1
+    assert core.state == S.ACTIVE                 # one overrun is survivable
+    assert status["CycleLatenessMax"] == pytest.approx(12.0)
+    for k in range(21, 130):
+        status = cycle(k, lateness_s=0.001)
+    assert status["FaultOverrun"] == 0          # outside the 1 s window
+    assert status["CycleLatenessMax"] == pytest.approx(1.0)
+    for k in range(130, 133):
+        status = cycle(k, lateness_s=0.011, overrun=True)
+    assert core.state == S.SAFE and "overruns persisting" in core.transitions[-1].cause
+    status = cycle(133, lateness_s=0.0, overrun=True, missed_cycles=70_000)
+    assert status["OverrunCount"] == 65535
