@@ -102,6 +102,9 @@ class E2EReceiver:
     expected_length: int = 8
     last_counter: dict[int, int] = field(default_factory=dict)
     counters: dict[int, E2ECounters] = field(default_factory=dict)
+    # Frames of an ID discarded for CRC or length since its last accepted frame: their counters
+    # are unknown, so the next good frame may legitimately be that many steps further on.
+    corrupt_since_accept: dict[int, int] = field(default_factory=dict)
 
     def check(self, frame_id: int, data: bytes | bytearray) -> E2EStatus:
         stats = self.counters.get(frame_id)
@@ -109,19 +112,24 @@ class E2EReceiver:
             stats = self.counters[frame_id] = E2ECounters()
         if len(data) != self.expected_length:
             stats.wrong_length += 1
+            self._note_corrupt(frame_id)
             return E2EStatus.WRONG_LENGTH
         # autosar-e2e wants a writable buffer even for the check
         if not e2e_p01_check(bytearray(data), frame_id, data_id_mode=E2E_P01_DATAID_BOTH):
             stats.wrong_crc += 1
+            self._note_corrupt(frame_id)
             return E2EStatus.WRONG_CRC
         counter = data[1] & 0x0F
         last = self.last_counter.get(frame_id)
         self.last_counter[frame_id] = counter
+        corrupt = self.corrupt_since_accept.pop(frame_id, 0)
         if last is None:
             stats.ok += 1
             return E2EStatus.INITIAL
         delta = (counter - last) % COUNTER_MODULO
-        if delta == 1:
+        if 1 <= delta <= 1 + corrupt:
+            # The gap is exactly the frames already discarded (and counted) as corrupt: this
+            # frame continues the sequence; the corrupt ones must not cost a second good frame.
             stats.ok += 1
             return E2EStatus.OK
         if delta == 0:
@@ -133,9 +141,14 @@ class E2EReceiver:
         stats.lost += delta - 1
         return E2EStatus.WRONG_SEQUENCE
 
+    def _note_corrupt(self, frame_id: int) -> None:
+        if frame_id in self.last_counter:
+            self.corrupt_since_accept[frame_id] = self.corrupt_since_accept.get(frame_id, 0) + 1
+
     def forget(self, frame_id: int) -> None:
         """After a timeout the sender may restart its counter anywhere: re-initialise."""
         self.last_counter.pop(frame_id, None)
+        self.corrupt_since_accept.pop(frame_id, None)
 
 
 class FrameDecoder:

@@ -70,6 +70,8 @@ class SuspensionConfig:
     tire_damping_Ns_per_m: float = spec(0.0, 1e5)
     end_stop_stiffness_N_per_m: float = spec(1e4, 1e9, doc="initial rate of the progressive bump/rebound stops (wheel side)")
     end_stop_progression_per_m: float = spec(0.0, 1e4, doc="stop force = k x (1 + p x)")
+    anti_roll_bar_rate_front_N_per_m: float = spec(0.0, 1e7, doc="wheel-side rate for opposite travel, F = k (w_l - w_r)")
+    anti_roll_bar_rate_rear_N_per_m: float = spec(0.0, 1e7)
 
 
 @dataclass(frozen=True)

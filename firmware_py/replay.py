@@ -37,7 +37,6 @@ import argparse
 import collections
 import datetime
 import gzip
-import io
 import json
 import math
 import os
@@ -57,6 +56,9 @@ from firmware_py.codec import FrameDecoder, load_database, sent_frame_ids
 from firmware_py.types import ControllerState, ControlMode
 
 PROGRESS_EVERY_FRAMES = 4096
+# Writers that serialise a message inside on_message_received and keep no reference to it: one
+# Message object can be refilled for every output frame (Message() costs more than the write).
+SERIALISING_WRITERS = frozenset((".log", ".asc", ".blf", ".csv", ".trc", ".txt"))
 MALFORMED_SHOWN = 20
 
 
@@ -297,8 +299,8 @@ def read_log(path: str | os.PathLike, report: ReadReport | None = None) -> Itera
 class DeterministicASCWriter(can.ASCWriter):
     """python-can's ASC writer whose ``date`` header is the log's start time, not the wall
     clock, and whose trigger block starts on the first timestamp truncated to a millisecond
-    (the header's resolution), so reading it back with absolute timestamps restores every
-    timestamp to the microsecond."""
+    (the header's resolution, written with three digits), so reading it back with absolute
+    timestamps restores every timestamp to the microsecond."""
 
     def __init__(self, file, start_timestamp: float, **kwargs: Any):
         self._start_ms = math.floor(start_timestamp * 1000.0) / 1000.0
@@ -307,8 +309,10 @@ class DeterministicASCWriter(can.ASCWriter):
 
     def _format_header_datetime(self, dt: datetime.datetime) -> str:
         # python-can calls this for the 'date' line (with now()) and the trigger block (with
-        # the first timestamp): both are the log start here.
-        return super()._format_header_datetime(self._header_date)
+        # the first timestamp): both are the log start here. The milliseconds are zero-padded
+        # (python-can 4.6 writes 2 ms as ".2", which its reader and CANoe take as 200 ms).
+        dt = self._header_date
+        return dt.strftime(f"%a %b %d %H:%M:%S.{dt.microsecond // 1000:03d} %Y")
 
     def log_event(self, message: str, timestamp: float | None = None) -> None:
         if not self.header_written:
@@ -326,6 +330,22 @@ def open_writer(path: str | os.PathLike, start_timestamp: float, **kwargs: Any) 
     if _format_suffix(path) == ".asc" and path.suffix.lower() == ".asc":
         return DeterministicASCWriter(str(path), start_timestamp, **kwargs)
     return can.Logger(str(path), **kwargs)
+
+
+def convert_log(src: str | os.PathLike, dst: str | os.PathLike) -> ReadReport:
+    """Copy every frame of ``src`` to ``dst`` (formats from the suffixes), streamed."""
+    report = ReadReport()
+    writer = None
+    try:
+        for msg in read_log(src, report):
+            if writer is None:
+                writer = open_writer(dst, msg.timestamp)
+            writer.on_message_received(msg)
+    finally:
+        if writer is None:
+            writer = open_writer(dst, 0.0)
+        writer.stop()
+    return report
 
 
 # ------------------------------------------------------------------------------------------
@@ -381,6 +401,8 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
     messages = read_log(in_path, result.read)
     bar = _progress_bar(in_path, progress)
     writer = None
+    reuse = False
+    out_msg = None
     make_message = can.Message
     frames_read = result.frames_read
     flag_cycles = result.status_flag_cycles
@@ -423,13 +445,23 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
                 continue
             if writer is None and out_path is not None:
                 writer = open_writer(out_path, cycles[0][0])
+                reuse = _format_suffix(Path(out_path)) in SERIALISING_WRITERS
+                out_msg = make_message(arbitration_id=0, is_extended_id=False, is_rx=False,
+                                       check=False)
             for t_cycle, frames in cycles:
                 flag_cycles[int(core.faults)] += 1
                 if writer is not None:
                     for frame_id, data in frames:
-                        writer.on_message_received(make_message(
-                            timestamp=t_cycle, arbitration_id=frame_id, data=data,
-                            is_extended_id=False, is_rx=False, check=False))
+                        if reuse:
+                            out_msg.timestamp = t_cycle
+                            out_msg.arbitration_id = frame_id
+                            out_msg.data = data
+                            out_msg.dlc = len(data)
+                            writer.on_message_received(out_msg)
+                        else:
+                            writer.on_message_received(make_message(
+                                timestamp=t_cycle, arbitration_id=frame_id, data=data,
+                                is_extended_id=False, is_rx=False, check=False))
                 result.frames_written += len(frames)
             result.cycles += len(cycles)
     finally:
@@ -455,7 +487,7 @@ def _hex_counter(counter) -> dict[str, int]:
 
 def summary(result: ReplayResult, in_path: str | os.PathLike, out_path) -> dict:
     """The ``--json`` object."""
-    from firmware_py.runtime import STATUS_FAULT_SIGNALS, Fault  # noqa: PLC0415
+    from firmware_py.runtime import Fault  # noqa: PLC0415
 
     core = result.core
     stats = core.stats

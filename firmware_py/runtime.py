@@ -208,7 +208,7 @@ class ControllerCore:
             if frame_id == SUSP_MODE_REQ:
                 self._on_mode_request(timestamp)
             else:
-                for m in self.supervisor._by_frame[frame_id]:
+                for m in self.supervisor.monitors_of(frame_id):
                     if m.fault is not None:
                         stats.plausibility[m.fault.value] += 1
         elif status is not E2EStatus.REPEATED:

@@ -269,6 +269,10 @@ class Supervisor:
     # ----------------------------------------------------------------------------------------
     # per cycle
     # ----------------------------------------------------------------------------------------
+    def monitors_of(self, frame_id: int) -> list[SignalMonitor]:
+        """The supervised signals of a sensor frame (empty for SUSP_MODE_REQ)."""
+        return self._by_frame.get(frame_id, [])
+
     def update_deadlines(self, t_s: float) -> list[FrameMonitor]:
         """Marks frames lost whose deadline expired by ``t_s``; returns the newly lost ones."""
         newly_lost = []

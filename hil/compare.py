@@ -47,7 +47,7 @@ CASES = (
 CASE_BY_KEY = {c.key: c for c in CASES}
 DEMO_CASES = ("iso-rough@10", "washboard-asym@10")
 QUICK_DURATION_S = 6.0
-DEMO_DURATION_S = 12.0
+DEMO_DURATION_S = None  # the tracks' full length: the same runs as those cases of compare
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,7 +314,7 @@ def run_demo(config, out_dir: Path, *, jobs: int | None = None, seed: int = 1) -
     results = run_matrix(config, list(DEMO_CASES), CONTROLLERS, out_dir, duration_s=DEMO_DURATION_S,
                          seed=seed, jobs=jobs, desc="demo")
     meta = {"name": "demo", "title": "Demo: passive vs sky-cg vs sky-ra", "seed": seed,
-            "duration_note": f"{DEMO_DURATION_S} s runs"}
+            "duration_note": "each track's full duration"}
     result = _write_outputs(results, out_dir, config=config, controllers=CONTROLLERS, meta=meta)
     table = demo_table(results) + "\n" + targets_markdown(result["targets"])
     (out_dir / "demo.txt").write_text(table + "\n", "utf-8")

@@ -11,7 +11,7 @@ Buses:
   ``virtual`` bus object on one private channel (``preserve_timestamps=True``: a frame's timestamp
   is the simulation time its sender stamped). Lockstep per control period P (10 ms), k = 0, 1, ...:
 
-      plant.advance(k P) ; plant.sensor_frames(k P) -> sent on the plant's bus
+      plant.sensor_frames(k P) (advances the plant to k P + sensor phase) -> sent on the plant's bus
       controller bus: receive, tap, FrameTrigger.feed(frame)   (runs every cycle T <= frame time)
       FrameTrigger.advance_to((k + 1) P) -> cycle at (k + 1) P -> DAMPER_CMD, SUSP_STATUS sent on
       the controller's bus with timestamp (k + 1) P
@@ -55,6 +55,9 @@ CONTROLLERS = PASSIVE_CONTROLLERS + ACTIVE_CONTROLLERS
 # controller leaves INIT within a few cycles; 2 s is more than 3 time constants of the slowest
 # (0.9 Hz, zeta >= 0.2) body mode and of the ISO 2631 0.4 Hz band limit.
 DEFAULT_SETTLE_S = 2.0
+# Plant signals for the metrics: 500 Hz resolves everything up to the ISO 2631 weightings'
+# 80 Hz and wheel hop (9 Hz) many times over; the weighting filter upsamples internally.
+RECORD_HZ = 500.0
 LOG_CHANNEL = "vcan0"   # channel name written into can.log (candump convention)
 _channel_ids = itertools.count()
 
@@ -173,11 +176,14 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
 
     period = float(config.runtime.period_s)
-    plant = VehiclePlant(config, track_obj, speed, seed, damper=plant_damper_for(controller))
     active = controller in ACTIVE_CONTROLLERS
+    # The vehicle's mode switch requests the controller under test (SUSP_MODE_REQ every 100 ms).
+    mode = ControlMode.from_cli(controller) if active else ControlMode.SAFE
+    plant = VehiclePlant(config, track_obj, speed, seed, damper=plant_damper_for(controller),
+                         record_hz=RECORD_HZ, mode_request=mode)
     trigger = None
     if active:
-        core = ControllerCore(config, mode=ControlMode.from_cli(controller))
+        core = ControllerCore(config, mode=mode)
         trigger = FrameTrigger(core, period)
     counter = TapCounter(tap) if tap is not None else None
 
@@ -223,7 +229,7 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
         for k in range(n_steps):
             t_cycle = k * period
             t_next = (k + 1) * period
-            plant.advance(t_cycle)
+            # sensor_frames advances the plant to this cycle's sampling instant itself
             for msg in plant.sensor_frames(t_cycle):
                 msg.channel = LOG_CHANNEL
                 plant_bus.send(msg)
@@ -258,5 +264,19 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
 
 def record_from_plant(plant, config) -> RunRecord:
     """The plant's recorder in the harness's normalised form."""
-    rec = plant.recorder
-    raise NotImplementedError(rec)
+    return record_from_recorder(plant.recorder, config)
+
+
+def record_from_recorder(rec, config) -> RunRecord:
+    """From ``plant_sim.vehicle.PlantRecorder`` (or anything with the same attributes)."""
+    return RunRecord(
+        t=np.asarray(rec.t, float), fs_hz=float(rec.sample_rate_hz),
+        heave_acc=np.asarray(rec.heave_acc, float), pitch_acc=np.asarray(rec.pitch_acc, float),
+        roll_acc=np.asarray(rec.roll_acc, float),
+        sf_cg=np.asarray(rec.sf_cg, float), sf_seat=np.asarray(rec.sf_seat, float),
+        tire_force_N=np.asarray(rec.tire_force, float), tire_static_N=np.asarray(rec.static_tire_load, float),
+        strut_defl_m=np.asarray(rec.strut_defl, float),
+        free_bump_m=np.asarray(rec.free_stroke_bump, float), free_rebound_m=np.asarray(rec.free_stroke_rebound, float),
+        end_stop_contact=np.asarray(rec.end_stop_hit, bool), lift_off=np.asarray(rec.lift_off, bool),
+        current_delivered_A=np.asarray(rec.current_delivered, float),
+        seat_position_m=tuple(float(v) for v in config.vehicle.seat_position_m))

@@ -174,9 +174,10 @@ def run_metrics(record, trace, *, controller: str, track: str, speed_kmh: float,
     hits = [count_rising_edges(record.end_stop_contact[w, i]) for i in range(4)]
 
     timing = _timing(trace, t_start, timing_basis, cycle_lateness_s, overruns)
-    in_window = trace.status_t >= t_start if trace.status_t.size else np.zeros(0, dtype=bool)
-    states_t = trace.status_t[in_window] if trace.status_t.size else []
-    states_s = [s for s, keep in zip(trace.status_state, in_window) if keep]
+    # The state reported last before the window holds into it.
+    first = max(0, int(np.searchsorted(trace.status_t, t_start, side="right")) - 1)
+    states_t = trace.status_t[first:]
+    states_s = trace.status_state[first:]
 
     m = {
         "controller": controller,

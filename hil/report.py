@@ -13,6 +13,7 @@ from scipy import signal  # noqa: E402
 from hil import iso2631  # noqa: E402
 from hil.metrics import CORNERS  # noqa: E402
 
+CURRENT_EXCERPT_S = 2.0
 CORNER_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 CONTROLLER_COLOURS = {"passive": "0.45", "passive-ride": "0.7", "passive-handling": "0.25",
                       "sky-cg": "tab:blue", "sky-ra": "tab:red"}
@@ -21,6 +22,13 @@ CONTROLLER_COLOURS = {"passive": "0.45", "passive-ride": "0.7", "passive-handlin
 def _psd(x: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray]:
     nper = int(min(len(x), max(256, 2 ** int(np.log2(fs * 8)))))
     return signal.welch(x - np.mean(x), fs=fs, nperseg=nper)
+
+
+def _spectrum_axes(ax, fs: float) -> None:
+    """0.2-50 Hz, and five decades below the peak (the weighted spectrum falls off steeply)."""
+    ax.set_xlim(0.2, min(50.0, fs / 2))
+    peak = max(float(np.max(line.get_ydata())) for line in ax.get_lines())
+    ax.set_ylim(peak * 1e-5, peak * 3)
 
 
 def run_report(record, trace, metrics: dict, path: Path) -> None:
@@ -43,13 +51,23 @@ def run_report(record, trace, metrics: dict, path: Path) -> None:
     ax.legend(loc="upper right", fontsize=8)
 
     ax = axes[0, 1]
+    # Semi-active currents switch every few cycles: a 2 s excerpt keeps them readable.
+    lo_t = t[0] + settle
+    hi_t = min(t[-1], lo_t + CURRENT_EXCERPT_S)
+    sel = (t >= lo_t) & (t <= hi_t)
     for i, c in enumerate(CORNERS):
-        ax.plot(t, record.current_delivered_A[:, i], color=CORNER_COLOURS[i], lw=0.9, label=f"{c} delivered")
-        if trace.cmd_t.size:
-            ax.step(trace.cmd_t, trace.cmd_current_A[:, i], where="post", color=CORNER_COLOURS[i],
-                    lw=0.5, alpha=0.5, ls="--")
-    ax.set_title("damper current [A] (solid: delivered; dashed: DAMPER_CMD)")
-    ax.legend(loc="upper right", fontsize=8, ncol=2)
+        ax.plot(t[sel], record.current_delivered_A[sel, i], color=CORNER_COLOURS[i], lw=1.0, label=f"{c} delivered")
+    if trace.cmd_t.size:
+        cs = (trace.cmd_t >= lo_t) & (trace.cmd_t <= hi_t)
+        ax.step(trace.cmd_t[cs], trace.cmd_current_A[cs, 0], where="post", color="k", lw=0.7, ls="--",
+                label="fl DAMPER_CMD")
+    if not trace.cmd_t.size:
+        ax.text(0.5, 0.5, "passive damper: no controller on the bus", transform=ax.transAxes,
+                ha="center", va="center")
+    ax.set_title(f"damper current [A], {CURRENT_EXCERPT_S:g} s excerpt after settling")
+    ax.set_xlabel("t [s]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, ncol=3)
 
     ax = axes[1, 0]
     for i, c in enumerate(CORNERS):
@@ -67,7 +85,7 @@ def run_report(record, trace, metrics: dict, path: Path) -> None:
     ax.set_title("tire load [kN] (dotted: static)")
     ax.legend(loc="upper right", fontsize=8, ncol=4)
 
-    for ax in axes[:2].ravel():
+    for ax in (axes[0, 0], axes[1, 0], axes[1, 1]):
         ax.axvspan(t[0], t[0] + settle, color="0.9", zorder=-1)
         ax.set_xlabel("t [s] (shaded: settling, not evaluated)")
         ax.grid(alpha=0.3)
@@ -79,7 +97,7 @@ def run_report(record, trace, metrics: dict, path: Path) -> None:
                           (record.roll_acc, "roll [(rad/s²)²/Hz]")):
         f, p = _psd(series[start:], fs)
         ax.loglog(f[1:], p[1:], lw=0.9, label=label)
-    ax.set_xlim(0.2, min(50.0, fs / 2))
+    _spectrum_axes(ax, fs)
     ax.set_title("spectra of body acceleration (Welch)")
     ax.set_xlabel("f [Hz]")
     ax.legend(fontsize=8)
@@ -92,7 +110,7 @@ def run_report(record, trace, metrics: dict, path: Path) -> None:
     zw, fsw = iso2631.weight("Wk", z, fs)
     f, p = _psd(zw[int(round((t[0] + settle - t[0]) * fsw)):], fsw)
     ax.loglog(f[1:], p[1:], lw=0.9, label="seat z, Wk weighted")
-    ax.set_xlim(0.2, min(50.0, fs / 2))
+    _spectrum_axes(ax, fs)
     ax.set_title("seat vertical acceleration spectrum [(m/s²)²/Hz]")
     ax.set_xlabel("f [Hz]")
     ax.legend(fontsize=8)

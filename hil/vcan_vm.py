@@ -138,7 +138,7 @@ _ENV_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _KERNEL_CMDLINE = (
     "console=ttyS0 quiet loglevel=1 panic=-1 rdinit=/init "
     "mitigations=off i8042.noaux i8042.nokbd i8042.nopnp 8250.nr_uarts=1 "
-    "random.trust_cpu=on tsc=reliable no_timer_check"
+    "random.trust_cpu=on"
 )
 
 # Debian package -> what it provides here.
@@ -600,21 +600,26 @@ class ConsoleDemux:
             self.boot_log.extend(self._pending[:index])
             del self._pending[: index + len(self._begin)]
             self.started = True
-        index = self._pending.find(self._end)
-        if index >= 0:
-            tail = self._pending[index + len(self._end) :]
-            match = re.match(rb"(\d+)@@", bytes(tail))
-            if match is None:  # marker not complete yet
+        search_from = 0
+        while True:
+            index = self._pending.find(self._end, search_from)
+            if index < 0:
+                break
+            tail = bytes(self._pending[index + len(self._end) :])
+            match = re.match(rb"(\d+)@@", tail)
+            if match is not None:
+                self.exit_status = int(match.group(1))
+                emit = bytes(self._pending[:index])
+                self.output.extend(emit)
+                self._pending.clear()
+                self.finished = True
+                return emit
+            if re.fullmatch(rb"\d*@?", tail):  # may still become the marker: hold it back
                 emit = bytes(self._pending[:index])
                 del self._pending[:index]
                 self.output.extend(emit)
                 return emit
-            self.exit_status = int(match.group(1))
-            emit = bytes(self._pending[:index])
-            self.output.extend(emit)
-            self._pending.clear()
-            self.finished = True
-            return emit
+            search_from = index + 1  # same prefix but malformed: it is CMD output
         safe = max(0, len(self._pending) - (len(self._end) - 1))
         emit = bytes(self._pending[:safe])
         del self._pending[:safe]

@@ -49,8 +49,8 @@ N_Q = 7
 P_MASS, P_G, P_MW_F, P_MW_R, P_IXX, P_IYY, P_KS_F, P_KS_R, P_SPRE_F, P_SPRE_R = range(10)
 P_KT, P_CT, P_KSTOP, P_PSTOP, P_WBUMP_F, P_WREB_F, P_WBUMP_R, P_WREB_R, P_KARB_F, P_KARB_R = range(10, 20)
 P_TDEF_F, P_TDEF_R, P_SPEED, P_REAR_DELAY_X, P_DAMPER_MODE, P_C_LIN, P_WN, P_MR0 = range(20, 28)
-P_CB_LO, P_CB_HI, P_CR_LO, P_CR_HI, P_VK_B, P_VK_R, P_FD_STEP = range(28, 35)
-N_PARAMS = 35
+P_CB_LO, P_CB_HI, P_CR_LO, P_CR_HI, P_VK_B, P_VK_R, P_FD_STEP, P_REC_ENERGY = range(28, 36)
+N_PARAMS = 36
 
 DAMPER_NONE, DAMPER_SEMI, DAMPER_LINEAR, DAMPER_DEGRESSIVE = 0, 1, 2, 3
 
@@ -77,75 +77,71 @@ N_REC = len(REC_NAMES)
 D_TIRE, D_DEFL, D_TRAVEL, D_DVEL, D_DFORCE, D_STOP = 0, 4, 8, 12, 16, 20
 D_OUT, D_OY, D_OZ, D_IXX, D_IYY, D_OX, D_RC = 24, 25, 26, 27, 28, 29, 30
 N_DIAG = 31
+# Scratch vector of one evaluation (travels, road, forces, RA frame).
+WORK_SIZE = 48
 
 
 @njit(cache=True)
 def _lookup(nodes, coef, q, w):
-    """Value and derivative of tabulated quantity q at travel w (linear beyond the ends)."""
+    """Value and derivative of tabulated quantity q at travel w on the uniform grid ``nodes``
+    (linear extrapolation beyond the ends)."""
     n = nodes.shape[0]
-    if w <= nodes[0]:
-        k = 0
-        d = 0.0
-        c0, c1, c2, c3 = coef[q, 0, k], coef[q, 1, k], coef[q, 2, k], coef[q, 3, k]
-        return c3 + c2 * (w - nodes[0]), c2
-    if w >= nodes[n - 1]:
+    w_lo, w_hi = nodes[0], nodes[n - 1]
+    if w <= w_lo:
+        return coef[q, 3, 0] + coef[q, 2, 0] * (w - w_lo), coef[q, 2, 0]
+    k = int((w - w_lo) * ((n - 1) / (w_hi - w_lo)))
+    if k > n - 2:
         k = n - 2
-        d = nodes[n - 1] - nodes[k]
-        c0, c1, c2, c3 = coef[q, 0, k], coef[q, 1, k], coef[q, 2, k], coef[q, 3, k]
-        v = ((c0 * d + c1) * d + c2) * d + c3
-        g = (3.0 * c0 * d + 2.0 * c1) * d + c2
-        return v + g * (w - nodes[n - 1]), g
-    k = np.searchsorted(nodes, w) - 1
-    if k < 0:
-        k = 0
-    d = w - nodes[k]
+    if w >= w_hi:
+        d = w_hi - nodes[k]
+    else:
+        d = w - nodes[k]
     c0, c1, c2, c3 = coef[q, 0, k], coef[q, 1, k], coef[q, 2, k], coef[q, 3, k]
-    return ((c0 * d + c1) * d + c2) * d + c3, (3.0 * c0 * d + 2.0 * c1) * d + c2
+    v = ((c0 * d + c1) * d + c2) * d + c3
+    g = (3.0 * c0 * d + 2.0 * c1) * d + c2
+    if w >= w_hi:
+        v += g * (w - w_hi)
+    return v, g
 
 
 @njit(cache=True)
-def _roll_centre(tl_y, tl_z, il_y, il_z, tr_y, tr_z, ir_y, ir_z):
-    """Where lines TC-IC of the left and right corner meet in the y-z plane (linkage.roll_centre)."""
-    dpy, dpz = il_y - tl_y, il_z - tl_z
-    dqy, dqz = ir_y - tr_y, ir_z - tr_z
+def _corner_points(nodes, coef, w, side, tcz0, geo, variant, i):
+    """TC (x, y, z) and IC (y, z) of corner i at travel w into geo[variant, i] (right mirrored)."""
+    geo[variant, i, 0] = _lookup(nodes, coef, 1, w)[0]
+    geo[variant, i, 1] = side * _lookup(nodes, coef, 2, w)[0]
+    geo[variant, i, 2] = tcz0 + w
+    geo[variant, i, 3] = side * _lookup(nodes, coef, 3, w)[0]
+    geo[variant, i, 4] = _lookup(nodes, coef, 4, w)[0]
+
+
+@njit(cache=True)
+def _axle_rc(geo, vl, il, vr, ir):
+    """Roll centre of an axle (linkage.roll_centre): lines TC-IC of both corners in the y-z plane;
+    x on the line joining the two contacts."""
+    tly, tlz, ily, ilz = geo[vl, il, 1], geo[vl, il, 2], geo[vl, il, 3], geo[vl, il, 4]
+    tryy, trz, iry, irz = geo[vr, ir, 1], geo[vr, ir, 2], geo[vr, ir, 3], geo[vr, ir, 4]
+    dpy, dpz = ily - tly, ilz - tlz
+    dqy, dqz = iry - tryy, irz - trz
     det = dqy * dpz - dpy * dqz
-    ry, rz = tr_y - tl_y, tr_z - tl_z
+    ry, rz = tryy - tly, trz - tlz
     s = (dqy * rz - ry * dqz) / det
-    return tl_y + s * dpy, tl_z + s * dpz
+    y, z = tly + s * dpy, tlz + s * dpz
+    tlx, trx = geo[vl, il, 0], geo[vr, ir, 0]
+    x = tlx + (y - tly) * (trx - tlx) / (tryy - tly)
+    return x, y, z
 
 
 @njit(cache=True)
-def _mass_matrix(w, nodes_f, coef_f, nodes_r, coef_r, P, tcz0_f, tcz0_r, M, ra):
-    """Body mass matrix (z, phi, theta) of the roll-axis model at travels w; ra gets
-    (o_x, o_y, o_z, I_RA,xx, I_RA,yy, rc_front_z, rc_rear_z)."""
-    # Roll centres of both axles from the four corners' tabulated TC and IC (right mirrored).
-    tf = np.empty(8)
-    for axle in range(2):
-        nodes = nodes_f if axle == 0 else nodes_r
-        coef = coef_f if axle == 0 else coef_r
-        tcz0 = tcz0_f if axle == 0 else tcz0_r
-        wl, wr = w[2 * axle], w[2 * axle + 1]
-        tly = _lookup(nodes, coef, 2, wl)[0]
-        ily = _lookup(nodes, coef, 3, wl)[0]
-        ilz = _lookup(nodes, coef, 4, wl)[0]
-        tlx = _lookup(nodes, coef, 1, wl)[0]
-        tryy = -_lookup(nodes, coef, 2, wr)[0]
-        iry = -_lookup(nodes, coef, 3, wr)[0]
-        irz = _lookup(nodes, coef, 4, wr)[0]
-        trx = _lookup(nodes, coef, 1, wr)[0]
-        tlz = tcz0 + wl
-        trz = tcz0 + wr
-        y, z = _roll_centre(tly, tlz, ily, ilz, tryy, trz, iry, irz)
-        x = tlx + (y - tly) * (trx - tlx) / (tryy - tly)
-        tf[4 * axle], tf[4 * axle + 1], tf[4 * axle + 2] = x, y, z
-    # RA frame exactly as firmware_py.kinematics.rollaxis.roll_axis_frame.
-    xr, yr, zr = tf[4], tf[5], tf[6]
-    dx, dy = tf[0] - xr, tf[1] - yr
+def _ra_mass(xf, yf, zf, xr, yr, zr, P, M, ra):
+    """Body mass matrix (z, phi, theta) of the roll-axis model for the two roll centres; ra gets
+    (o_x, o_y, o_z, I_RA,xx, I_RA,yy). The RA frame is that of
+    firmware_py.kinematics.rollaxis.roll_axis_frame."""
+    dx, dy = xf - xr, yf - yr
     length = math.sqrt(dx * dx + dy * dy)
     exx, exy = dx / length, dy / length
     s = -(xr * exx + yr * exy)
     ox, oy = xr + s * exx, yr + s * exy
-    oz = zr + (tf[2] - zr) * (s / length)
+    oz = zr + (zf - zr) * (s / length)
     eyx, eyy = -exy, exx
     cg_x = -(ox * exx + oy * exy)
     cg_y = -(ox * eyx + oy * eyy)
@@ -155,19 +151,32 @@ def _mass_matrix(w, nodes_f, coef_f, nodes_r, coef_r, P, tcz0_f, tcz0_r, M, ra):
     i_ra_xx = exx * exx * ixx + exy * exy * iyy + m * (cg_y * cg_y + cg_z * cg_z)
     i_ra_yy = eyx * eyx * ixx + eyy * eyy * iyy + m * (cg_x * cg_x + cg_z * cg_z)
     # T = 1/2 (m (u.qd)^2 + Ixx (a.qd)^2 + Iyy (b.qd)^2), qd = (zdot, phidot, thetadot)
-    u0, u1, u2 = 1.0, oy, -ox
+    u1, u2 = oy, -ox
     a1, a2 = exx, exy
     b1, b2 = eyx, eyy
-    M[0, 0] = m * u0 * u0
-    M[0, 1] = m * u0 * u1
-    M[0, 2] = m * u0 * u2
+    M[0, 0] = m
+    M[0, 1] = m * u1
+    M[0, 2] = m * u2
     M[1, 1] = m * u1 * u1 + i_ra_xx * a1 * a1 + i_ra_yy * b1 * b1
     M[1, 2] = m * u1 * u2 + i_ra_xx * a1 * a2 + i_ra_yy * b1 * b2
     M[2, 2] = m * u2 * u2 + i_ra_xx * a2 * a2 + i_ra_yy * b2 * b2
     M[1, 0] = M[0, 1]
     M[2, 0] = M[0, 2]
     M[2, 1] = M[1, 2]
-    ra[0], ra[1], ra[2], ra[3], ra[4], ra[5], ra[6] = ox, oy, oz, i_ra_xx, i_ra_yy, tf[2], tf[6]
+    ra[0], ra[1], ra[2], ra[3], ra[4] = ox, oy, oz, i_ra_xx, i_ra_yy
+
+
+@njit(cache=True)
+def _mass_matrix_at(w, nodes_f, coef_f, nodes_r, coef_r, tc0, P, M, ra):
+    """Mass matrix at travels w (used by the energy)."""
+    geo = np.empty((1, 4, 5))
+    for i in range(4):
+        axle = i // 2
+        _corner_points(nodes_f if axle == 0 else nodes_r, coef_f if axle == 0 else coef_r, w[i],
+                       1.0 if i % 2 == 0 else -1.0, tc0[axle, 2], geo, 0, i)
+    xf, yf, zf = _axle_rc(geo, 0, 0, 0, 1)
+    xr, yr, zr = _axle_rc(geo, 0, 2, 0, 3)
+    _ra_mass(xf, yf, zf, xr, yr, zr, P, M, ra)
 
 
 @njit(cache=True)
@@ -255,8 +264,10 @@ def _travels(x, nodes_f, coef_f, nodes_r, coef_r, tc0, w, dw):
         nodes = nodes_f if axle == 0 else nodes_r
         coef = coef_f if axle == 0 else coef_r
         tcz0 = tc0[axle, 2]
-        wi = x[3 + i] - z
-        for _ in range(4):
+        # Start from the design contact point carried by the rotated body; Newton converges
+        # quadratically (the contact moves a few mm per 100 mm of travel).
+        wi = x[3 + i] - z - (r0 * tc0[axle, 0] + r1 * side * tc0[axle, 1] + (r2 - 1.0) * tcz0)
+        for _ in range(3):
             px, gx = _lookup(nodes, coef, 1, wi)
             py, gy = _lookup(nodes, coef, 2, wi)
             py *= side
@@ -284,22 +295,42 @@ def _travels(x, nodes_f, coef_f, nodes_r, coef_r, tc0, w, dw):
 def derivative(t, x, xdot, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
                track_z, track_dz, track_x0, track_dx, i_cmd, diag):
     """xdot = f(t, x); ``diag`` receives per-corner forces and RA quantities of this state."""
-    w = np.empty(4)
+    work = np.empty(WORK_SIZE)
     dw = np.empty((4, N_Q))
+    geo = np.empty((3, 4, 5))
+    mats = np.empty((3, 3, 3))
+    derivative_ws(t, x, xdot, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
+                  track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
+
+
+
+@njit(cache=True)
+def derivative_ws(t, x, xdot, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
+                  track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats):
+    """``derivative`` with caller-provided scratch arrays (no allocation in the integration loop)."""
+    w = work[0:4]
+    z0 = work[4:8]
+    zd0 = work[8:12]
+    Q = work[12:19]
+    wdot = work[19:23]
+    G = work[23:27]
+    ra = work[27:32]
+    scratch = work[32:37]
+    Mdot_qd = work[37:40]
+    M = mats[0]
+    Mp = mats[1]
+    Mm = mats[2]
     _travels(x, nodes_f, coef_f, nodes_r, coef_r, tc0, w, dw)
-    z0 = np.empty(4)
-    zd0 = np.empty(4)
     _road(t, track_z, track_dz, track_x0, track_dx, P, z0, zd0)
     qd = x[N_Q:2 * N_Q]
-    Q = np.zeros(N_Q)
+    for j in range(N_Q):
+        Q[j] = 0.0
     mode = int(P[P_DAMPER_MODE])
     out_of_range = 0.0
-    wdot = np.empty(4)
     for i in range(4):
         wdot[i] = 0.0
         for j in range(N_Q):
             wdot[i] += dw[i, j] * qd[j]
-    G = np.empty(4)
     for i in range(4):
         axle = i // 2
         nodes = nodes_f if axle == 0 else nodes_r
@@ -346,29 +377,38 @@ def derivative(t, x, xdot, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coe
         Q[3 + i] += ft - P[P_MW_F + axle] * P[P_G]
         diag[D_TIRE + i] = ft
     Q[0] -= P[P_MASS] * P[P_G]
-    # Roll-axis mass matrix and its travel derivatives (Lagrange's velocity terms).
-    M = np.empty((3, 3))
-    ra = np.empty(7)
-    _mass_matrix(w, nodes_f, coef_f, nodes_r, coef_r, P, tc0[0, 2], tc0[1, 2], M, ra)
+    # Roll-axis mass matrix and its travel derivatives (Lagrange's velocity terms): corner
+    # points at w (variant 0), w + h (1) and w - h (2).
     h = P[P_FD_STEP]
-    Mp = np.empty((3, 3))
-    Mm = np.empty((3, 3))
-    scratch = np.empty(7)
-    wp = np.empty(4)
-    Mdot_qd = np.zeros(3)
     for i in range(4):
-        for k in range(4):
-            wp[k] = w[k]
-        wp[i] = w[i] + h
-        _mass_matrix(wp, nodes_f, coef_f, nodes_r, coef_r, P, tc0[0, 2], tc0[1, 2], Mp, scratch)
-        wp[i] = w[i] - h
-        _mass_matrix(wp, nodes_f, coef_f, nodes_r, coef_r, P, tc0[0, 2], tc0[1, 2], Mm, scratch)
+        axle = i // 2
+        nodes = nodes_f if axle == 0 else nodes_r
+        coef = coef_f if axle == 0 else coef_r
+        side = 1.0 if i % 2 == 0 else -1.0
+        _corner_points(nodes, coef, w[i], side, tc0[axle, 2], geo, 0, i)
+        _corner_points(nodes, coef, w[i] + h, side, tc0[axle, 2], geo, 1, i)
+        _corner_points(nodes, coef, w[i] - h, side, tc0[axle, 2], geo, 2, i)
+    xf, yf, zf = _axle_rc(geo, 0, 0, 0, 1)
+    xr, yr, zr = _axle_rc(geo, 0, 2, 0, 3)
+    _ra_mass(xf, yf, zf, xr, yr, zr, P, M, ra)
+    for a in range(3):
+        Mdot_qd[a] = 0.0
+    for i in range(4):
+        for variant in range(1, 3):
+            vl = variant if i == 0 or i == 2 else 0
+            vr = variant if i == 1 or i == 3 else 0
+            Mv = Mp if variant == 1 else Mm
+            if i < 2:
+                a, b, c = _axle_rc(geo, vl, 0, vr, 1)
+                _ra_mass(a, b, c, xr, yr, zr, P, Mv, scratch)
+            else:
+                a, b, c = _axle_rc(geo, vl, 2, vr, 3)
+                _ra_mass(xf, yf, zf, a, b, c, P, Mv, scratch)
         quad = 0.0
         for a in range(3):
             row = 0.0
             for b in range(3):
-                dm = (Mp[a, b] - Mm[a, b]) / (2.0 * h)
-                row += dm * qd[b]
+                row += (Mp[a, b] - Mm[a, b]) / (2.0 * h) * qd[b]
             Mdot_qd[a] += row * wdot[i]
             quad += qd[a] * row
         for j in range(N_Q):
@@ -411,8 +451,8 @@ def energy(x, P, nodes_f, coef_f, nodes_r, coef_r, tc0, track_z, track_dz, track
     zd0 = np.empty(4)
     _road(t, track_z, track_dz, track_x0, track_dx, P, z0, zd0)
     M = np.empty((3, 3))
-    ra = np.empty(7)
-    _mass_matrix(w, nodes_f, coef_f, nodes_r, coef_r, P, tc0[0, 2], tc0[1, 2], M, ra)
+    ra = np.empty(5)
+    _mass_matrix_at(w, nodes_f, coef_f, nodes_r, coef_r, tc0, P, M, ra)
     e = 0.0
     for a in range(3):
         for b in range(3):
@@ -467,7 +507,8 @@ def integrate(x, t0, n_steps, h, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_b
               track_z, track_dz, track_x0, track_dx, cmd_times, cmd_values, cmd_index,
               rec, rec_row, rec_every, step_index, imu, seat):
     """n_steps of classical RK4 from t0 (state x updated in place). Commanded currents switch at
-    the first step boundary at or after each cmd_times[k]. Returns (rec_row, cmd_index)."""
+    the first step boundary at or after each cmd_times[k]. A row is recorded at the end of every
+    step whose global index is a multiple of rec_every. Returns (rec_row, cmd_index)."""
     k1 = np.empty(N_STATE)
     k2 = np.empty(N_STATE)
     k3 = np.empty(N_STATE)
@@ -475,43 +516,50 @@ def integrate(x, t0, n_steps, h, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_b
     xs = np.empty(N_STATE)
     diag = np.empty(N_DIAG)
     i_cmd = np.empty(4)
+    work = np.empty(WORK_SIZE)
+    dw = np.empty((4, N_Q))
+    geo = np.empty((3, 4, 5))
+    mats = np.empty((3, 3, 3))
     n_cmd = cmd_times.shape[0]
-    for n in range(n_steps):
+    record_energy = P[P_REC_ENERGY] != 0.0
+    for n in range(n_steps + 1):
         t = t0 + n * h
         while cmd_index + 1 < n_cmd and cmd_times[cmd_index + 1] <= t + 1e-9:
             cmd_index += 1
         for i in range(4):
             i_cmd[i] = cmd_values[cmd_index, i]
-        derivative(t, x, k1, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
-                   track_z, track_dz, track_x0, track_dx, i_cmd, diag)
+        # Recording at the end of a step and stage 1 of the next are the same evaluation.
+        recording = n > 0 and rec_every > 0 and (step_index + n) % rec_every == 0 and rec_row < rec.shape[0]
+        if n == n_steps and not recording:
+            break
+        derivative_ws(t, x, k1, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
+                      track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
+        if recording:
+            _record(rec, rec_row, t, x, k1, diag, i_cmd, P, imu, seat, track_z, track_dz,
+                    track_x0, track_dx, nodes_f, coef_f, nodes_r, coef_r, tc0, record_energy)
+            rec_row += 1
+        if n == n_steps:
+            break
         for j in range(N_STATE):
             xs[j] = x[j] + 0.5 * h * k1[j]
-        derivative(t + 0.5 * h, xs, k2, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
-                   track_z, track_dz, track_x0, track_dx, i_cmd, diag)
+        derivative_ws(t + 0.5 * h, xs, k2, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
+                      track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
         for j in range(N_STATE):
             xs[j] = x[j] + 0.5 * h * k2[j]
-        derivative(t + 0.5 * h, xs, k3, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
-                   track_z, track_dz, track_x0, track_dx, i_cmd, diag)
+        derivative_ws(t + 0.5 * h, xs, k3, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
+                      track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
         for j in range(N_STATE):
             xs[j] = x[j] + h * k3[j]
-        derivative(t + h, xs, k4, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
-                   track_z, track_dz, track_x0, track_dx, i_cmd, diag)
+        derivative_ws(t + h, xs, k4, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
+                      track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
         for j in range(N_STATE):
             x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-        step_index += 1
-        if rec_every > 0 and step_index % rec_every == 0 and rec_row < rec.shape[0]:
-            tn = t0 + (n + 1) * h
-            derivative(tn, x, k1, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
-                       track_z, track_dz, track_x0, track_dx, i_cmd, diag)
-            _record(rec, rec_row, tn, x, k1, diag, i_cmd, P, imu, seat, track_z, track_dz,
-                    track_x0, track_dx, nodes_f, coef_f, nodes_r, coef_r, tc0)
-            rec_row += 1
     return rec_row, cmd_index
 
 
 @njit(cache=True)
 def _record(rec, row, t, x, xd, diag, i_cmd, P, imu, seat, track_z, track_dz, track_x0,
-            track_dx, nodes_f, coef_f, nodes_r, coef_r, tc0):
+            track_dx, nodes_f, coef_f, nodes_r, coef_r, tc0, record_energy):
     r = rec[row]
     r[0] = t
     for j in range(3):
@@ -547,4 +595,6 @@ def _record(rec, row, t, x, xd, diag, i_cmd, P, imu, seat, track_z, track_dz, tr
     r[60] = x[N_Q + 1]
     r[61] = x[N_Q + 2] * math.cos(x[1])
     r[62] = -x[N_Q + 2] * math.sin(x[1])
-    r[63] = energy(x, P, nodes_f, coef_f, nodes_r, coef_r, tc0, track_z, track_dz, track_x0, track_dx, t)
+    r[63] = np.nan
+    if record_energy:
+        r[63] = energy(x, P, nodes_f, coef_f, nodes_r, coef_r, tc0, track_z, track_dz, track_x0, track_dx, t)

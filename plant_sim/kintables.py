@@ -4,7 +4,7 @@ Every per-wheel quantity depends on that wheel's own strut deflection only, so e
 corner is solved with ``firmware_py.kinematics.linkage.solve_corner`` at strut deflections
 ``TABLE_STEP_M`` (0.25 mm) apart over the whole possible stroke (free stroke plus end-stop
 margin), and interpolated with not-a-knot cubic splines *in wheel travel* w (bump +), the plant's
-coordinate. Tabulated: strut deflection s(w), tire contact TC_x(w), TC_y(w) (TC_z = TC_z0 + w
+coordinate (re-sampled on a uniform 0.25 mm travel grid for an O(1) lookup). Tabulated: strut deflection s(w), tire contact TC_x(w), TC_y(w) (TC_z = TC_z0 + w
 by the definition of wheel travel) and the instant centre IC_y(w), IC_z(w). The motion ratio is
 the spline's derivative ds/dw, so spring force and spring energy are exactly consistent.
 The right corner is the mirror image (y -> -y), as in the linkage module.
@@ -24,9 +24,14 @@ QUANTITIES = ("s", "tc_x", "tc_y", "ic_y", "ic_z")
 Q_S, Q_TCX, Q_TCY, Q_ICY, Q_ICZ = range(5)
 
 
+# The splines through the solver's samples are re-sampled on a uniform travel grid of this step
+# (the kernel then finds its interval in O(1)); the resampling error is O(h^4) ~ 1e-14 m.
+UNIFORM_STEP_M = 0.25e-3
+
+
 @dataclass(frozen=True)
 class AxleTable:
-    travel_nodes: np.ndarray   # w at the sampled deflections (increasing), m
+    travel_nodes: np.ndarray   # uniform travel grid w (increasing), m
     coef: np.ndarray           # (len(QUANTITIES), 4, n - 1) piecewise-cubic coefficients
     tc_design: tuple[float, float, float]
     travel_at_bump_stop: float     # w where the strut reaches free_stroke_bump_m
@@ -48,10 +53,12 @@ def build_axle_table(axle: AxleGeometry) -> AxleTable:
         raise ValueError("wheel travel is not monotonic in strut deflection: the linkage folds over")
     values = np.array([defl, [p.TC[0] for p in poses], [p.TC[1] for p in poses],
                        [p.IC[1] for p in poses], [p.IC[2] for p in poses]])
-    coef = np.stack([CubicSpline(travel, v).c for v in values])
+    n_uniform = int(np.ceil((travel[-1] - travel[0]) / UNIFORM_STEP_M)) + 1
+    uniform = np.linspace(travel[0], travel[-1], n_uniform)
+    coef = np.stack([CubicSpline(uniform, CubicSpline(travel, v)(uniform)).c for v in values])
     design = solve_corner(axle, 0.0, +1).TC
     to_travel = CubicSpline(defl, travel)
-    return AxleTable(travel_nodes=travel, coef=np.ascontiguousarray(coef), tc_design=tuple(design),
+    return AxleTable(travel_nodes=uniform, coef=np.ascontiguousarray(coef), tc_design=tuple(design),
                      travel_at_bump_stop=float(to_travel(axle.free_stroke_bump_m)),
                      travel_at_rebound_stop=float(to_travel(-axle.free_stroke_rebound_m)))
 

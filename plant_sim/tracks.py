@@ -155,8 +155,8 @@ WASHBOARD_F0_HZ = 0.25
 WASHBOARD_COUNT = 16
 WASHBOARD_SPEED_KMH = 10.0
 # Each sinusoid has the same vertical road velocity amplitude (A_k = V / (2 pi f_k)), so no band
-# dominates the excitation: 10 mm at 1 Hz, 40 mm at 0.25 Hz, 1.25 mm at 8 Hz.
-WASHBOARD_AMPLITUDE_AT_1HZ_M = 0.010
+# dominates the excitation: 8 mm at 1 Hz, 32 mm at 0.25 Hz, 1 mm at 8 Hz.
+WASHBOARD_AMPLITUDE_AT_1HZ_M = 0.008
 
 
 def _washboard_builder(antisymmetric: bool):
@@ -207,10 +207,10 @@ def _nf_builder(nf: NaturalFrequencyTrack):
     return build
 
 
-# Single obstacle [T §8] at 8 km/h: a (1 - cos) bump 100 mm high and 1.0 m long, 10 m after the
+# Single obstacle [T §8] at 8 km/h: a (1 - cos) bump 150 mm high and 0.75 m long, 10 m after the
 # start, on both tracks (sym) or on the left track only (asym).
-BUMP_HEIGHT_M = 0.10
-BUMP_LENGTH_M = 1.0
+BUMP_HEIGHT_M = 0.15
+BUMP_LENGTH_M = 0.75
 BUMP_START_M = 10.0
 
 
@@ -226,8 +226,8 @@ def _bump_builder(both: bool):
 
 # ISO 5008 stand-ins: classes chosen so the passive vehicle's heave r.m.s. is of the order of
 # the reference's table (see plant_sim/PARAMETERS.md for the measured values).
-ISO_SMOOTH_CLASS = "B"
-ISO_ROUGH_CLASS = "D"
+ISO_SMOOTH_CLASS = "D"
+ISO_ROUGH_CLASS = "F"
 
 
 def _specs() -> dict[str, TrackSpec]:
@@ -236,9 +236,9 @@ def _specs() -> dict[str, TrackSpec]:
                   "200 m, left/right coherence exp(-n/0.15)", 200.0, _iso_builder(ISO_SMOOTH_CLASS)),
         TrackSpec("iso-rough", 10.0, f"ISO 5008 rough-track stand-in: ISO 8608 class {ISO_ROUGH_CLASS}, "
                   "100 m, left/right coherence exp(-n/0.15)", 100.0, _iso_builder(ISO_ROUGH_CLASS)),
-        TrackSpec("washboard-sym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 10 mm/f[Hz], "
+        TrackSpec("washboard-sym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 8 mm/f[Hz], "
                   "left = right", 120.0, _washboard_builder(False)),
-        TrackSpec("washboard-asym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 10 mm/f[Hz], "
+        TrackSpec("washboard-asym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 8 mm/f[Hz], "
                   "right shifted by pi", 120.0, _washboard_builder(True)),
     ]
     for name, nf in NF_TRACKS.items():

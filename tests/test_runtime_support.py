@@ -104,14 +104,16 @@ class ScriptedLaw:
 
 
 def run_cycles(trigger, stream: SensorStream, k_from: int, k_to: int, hook=None):
-    """Feeds cycles k_from..k_to-1 of the stream; returns [(t_cycle, frames)]. ``hook(k)`` may
-    change the stream before cycle k's frames are made."""
+    """Feeds the frames of cycles k_from..k_to-1 and runs every cycle that sees them (up to
+    T = k_to * period, which sees the frames of k_to - 1); returns [(t_cycle, frames)].
+    ``hook(k)`` may change the stream before cycle k's frames are made."""
     results = []
     for k in range(k_from, k_to):
         if hook is not None:
             hook(k)
         for frame_id, data, t in stream.frames(k):
             results += trigger.feed(frame_id, data, t)
+    results += trigger.advance_to(k_to * stream.period_s)
     return results
 
 

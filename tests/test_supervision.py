@@ -3,8 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
-                               SUSP_STATUS, FrameDecoder)
+from firmware_py.codec import DAMPER_CMD, IMU_RATE, STRUT_POS, SUSP_STATUS, FrameDecoder
 from firmware_py.runtime import ControllerCore, Fault
 from firmware_py.scheduler import FrameTrigger
 from firmware_py.types import ControllerState as S
@@ -116,7 +115,9 @@ def test_degraded_recovers_after_debounce():
     stream.override = {"StrutDefl_FL": 203.0}
     run_cycles(trig, stream, 30, 31)
     stream.override = {}
-    t_fault = 30 * PERIOD_S + stream.phase_s
+    # The sample after the out-of-range one jumps back by ~190 mm in 10 ms: a rate fault, so the
+    # debounce runs from that second faulty sample.
+    t_fault = 31 * PERIOD_S + stream.phase_s
     run_cycles(trig, stream, 31, 120)
     assert [tr.to_state for tr in core.transitions] == [S.ACTIVE, S.DEGRADED, S.ACTIVE]
     dt = core.transitions[-1].t_s - t_fault
@@ -152,20 +153,16 @@ def test_rate_of_change_beyond_physical_is_implausible():
     run_cycles(trig, stream, 30, 31)
     assert core.state == S.DEGRADED
     assert core.stats.plausibility_by_signal[("StrutDefl_RR", "rate")] >= 1
-    # A change just inside the limit is fine.
+    # A change just inside the limit is fine. Same seed: the twin stream reproduces the values.
+    limit_mm = cfg.supervision.strut_rate_max_mm_per_s * PERIOD_S
+    twin = SensorStream(seed=11)
+    previous = [twin.signals(k)["STRUT_POS"]["StrutDefl_RR"] for k in range(30)][-1]
     _, core2, trig2, stream2 = setup()
     run_cycles(trig2, stream2, 0, 30)
-    limit_mm = cfg.supervision.strut_rate_max_mm_per_s * PERIOD_S
-    prev = stream2.signals(29)  # advances the rng; values of cycle 29 are recomputed below
-    del prev
-    stream2b = SensorStream(seed=11)
-    values = [stream2b.signals(k)["STRUT_POS"]["StrutDefl_RR"] for k in range(30)]
-    stream2.override = {"StrutDefl_RR": round(values[29], 1) + limit_mm - 0.5}
-    _, core3, trig3, stream3 = setup()
-    run_cycles(trig3, stream3, 0, 30)
-    stream3.override = {"StrutDefl_RR": round(values[29], 1) + limit_mm - 0.5}
-    run_cycles(trig3, stream3, 30, 31)
-    assert core3.state == S.ACTIVE
+    stream2.override = {"StrutDefl_RR": round(previous, 1) + limit_mm - 0.5}
+    run_cycles(trig2, stream2, 30, 31)
+    assert core2.state == S.ACTIVE
+    assert not core2.stats.plausibility
 
 
 def test_stuck_value_while_others_move_and_not_when_all_rest():
@@ -205,14 +202,18 @@ def test_e2e_wrong_crc_length_repeat_and_jump_are_discarded_and_counted():
     trig.feed(fid, data, t + 0.001)  # repeated
     e2e = core.stats.e2e[STRUT_POS]
     assert (e2e.wrong_crc, e2e.wrong_length, e2e.repeated) == (1, 1, 1)
-    # Skip three frames of the sender: counter jump -> discarded, 3 lost.
-    for k in range(21, 24):
+    # Two frames of the sender never arrive (within the deadline): counter jump -> the frame is
+    # discarded, 2 lost, and the sequence resynchronises on it.
+    for k in range(21, 23):
         stream.frames(k)
+    for frame_id, d, tk in stream.frames(23):
+        trig.feed(frame_id, d, tk)
+    assert e2e.wrong_sequence == 1 and e2e.lost == 2
+    assert core.stats.frames_in[STRUT_POS] == 20 + 4 + 1
+    assert core.stats.frames_accepted[STRUT_POS] == 21
     for frame_id, d, tk in stream.frames(24):
         trig.feed(frame_id, d, tk)
-    assert e2e.wrong_sequence == 1 and e2e.lost == 3
-    assert core.stats.frames_in[STRUT_POS] == 25 + 3
-    assert core.stats.frames_accepted[STRUT_POS] == 21
+    assert core.stats.frames_accepted[STRUT_POS] == 22
     res = trig.advance_to(0.251)
     assert status_of(res[-1][1])[1]["FaultE2E"] == 1
 

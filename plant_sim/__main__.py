@@ -1,0 +1,164 @@
+"""``python -m plant_sim tracks | modes | calibrate | run``."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from firmware_py.codec import DAMPER_CMD
+from firmware_py.config import ConfigError, load_config
+from firmware_py.types import ControlMode
+
+CYCLE_S = 0.01
+
+
+def _cmd_tracks(args) -> int:
+    from plant_sim.tracks import TRACKS, make_track  # noqa: PLC0415
+    rows = []
+    for name, spec in TRACKS.items():
+        track = make_track(name, 0)
+        rows.append({"name": name, "default_speed_kmh": round(spec.default_speed_kmh, 3),
+                     "length_m": spec.length_m,
+                     "default_duration_s": round(track.default_duration_s(), 2), "description": spec.description})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            print(f"{r['name']:<16} {r['default_speed_kmh']:>7.2f} km/h {r['default_duration_s']:>7.1f} s  {r['description']}")
+    return 0
+
+
+def _cmd_modes(args) -> int:
+    from plant_sim.modes import natural_frequencies  # noqa: PLC0415
+    freqs = natural_frequencies(load_config(args.config))
+    if args.json:
+        print(json.dumps(freqs, indent=2))
+    else:
+        for key in ("heave_hz", "pitch_hz", "roll_hz"):
+            print(f"{key[:-3]:<10} {freqs[key]:.4f} Hz")
+        print("wheel hop  " + ", ".join(f"{f:.3f}" for f in freqs["wheel_hop_hz"]) + " Hz")
+    return 0
+
+
+def _cmd_calibrate(args) -> int:
+    from plant_sim.calibrate import calibrate  # noqa: PLC0415
+    print(json.dumps(calibrate(load_config(args.config)), indent=2))
+    return 0
+
+
+def _open_bus(args):
+    import can  # noqa: PLC0415
+    kwargs = {"interface": args.interface, "channel": args.channel}
+    if args.interface == "udp_multicast":
+        kwargs["receive_own_messages"] = False
+    return can.Bus(**kwargs)
+
+
+def _cmd_run(args) -> int:
+    from plant_sim.tracks import make_track  # noqa: PLC0415
+    from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
+    config = load_config(args.config)
+    track = make_track(args.track, args.seed, args.speed_kmh)
+    plant = VehiclePlant(config, track, track.speed_kmh, args.seed, damper=args.damper,
+                         mode_request=ControlMode[args.mode_req])
+    duration = args.duration if args.duration is not None else track.default_duration_s()
+    n_cycles = int(math.floor(duration / CYCLE_S + 1e-9))
+    bus = _open_bus(args)
+    try:
+        if args.realtime:
+            _run_realtime(plant, bus, n_cycles)
+        else:
+            _run_lockstep(plant, bus, n_cycles, args.lockstep_timeout)
+        plant.advance(n_cycles * CYCLE_S)
+    finally:
+        bus.shutdown()
+    if args.metrics_out:
+        plant.recorder.to_npz(args.metrics_out, damper_cmd_accepted=plant.stats["damper_cmd_accepted"],
+                              damper_cmd_discarded=plant.stats["damper_cmd_discarded"])
+    return 0
+
+
+def _run_lockstep(plant, bus, n_cycles: int, timeout_s: float) -> None:
+    """One 10 ms step per cycle: send the cycle's sensor frames, then wait (up to timeout_s of
+    wall time) for the controller's DAMPER_CMD; it acts from the plant's current time. The
+    controller's first cycle is due only after its first input (scheduler semantics), so cycle 0
+    does not wait."""
+    for k in range(n_cycles):
+        for msg in plant.sensor_frames(k * CYCLE_S):
+            bus.send(msg)
+        if k == 0:
+            continue
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                break
+            msg = bus.recv(timeout=remaining)
+            if msg is None:
+                break
+            if msg.arbitration_id == DAMPER_CMD:
+                plant.on_frame(msg, t_s=plant.time_s)
+                break
+
+
+def _run_realtime(plant, bus, n_cycles: int) -> None:
+    """Paced by the wall clock: simulation time = wall time since start; commands act from the
+    simulation time they were received at."""
+    phase = plant.config.plant.sensor_phase_s
+    start = time.monotonic()
+    for k in range(n_cycles):
+        due = start + k * CYCLE_S + phase
+        while True:
+            now = time.monotonic()
+            if now >= due:
+                break
+            msg = bus.recv(timeout=due - now)
+            if msg is not None and msg.arbitration_id == DAMPER_CMD:
+                plant.on_frame(msg, t_s=max(time.monotonic() - start, plant.time_s))
+        for msg in plant.sensor_frames(k * CYCLE_S):
+            bus.send(msg)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m plant_sim", description=__doc__)
+    sub = parser.add_subparsers(dest="verb", required=True)
+    p = sub.add_parser("tracks", help="list the test tracks")
+    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("modes", help="undamped natural frequencies of the linearised plant")
+    p.add_argument("--config")
+    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("calibrate", help="fit spring, tire and inertias to the reference frequencies")
+    p.add_argument("--config")
+    p = sub.add_parser("run", help="the plant as its own process on a CAN bus")
+    p.add_argument("--config")
+    p.add_argument("--interface", required=True, choices=("udp_multicast", "socketcan", "virtual"))
+    p.add_argument("--channel", required=True)
+    p.add_argument("--track", required=True)
+    p.add_argument("--speed-kmh", type=float)
+    p.add_argument("--duration", type=float)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--damper", default="semi-active",
+                   choices=("semi-active", "passive", "passive-ride", "passive-handling"))
+    p.add_argument("--mode-req", default="SKYHOOK_RA", choices=[m.name for m in ControlMode])
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--lockstep", action="store_true", help="one step per DAMPER_CMD (default)")
+    pace.add_argument("--realtime", action="store_true", help="paced by the wall clock")
+    p.add_argument("--lockstep-timeout", type=float, default=1.0, help="wall seconds to wait for DAMPER_CMD")
+    p.add_argument("--metrics-out", help="write the recorder as .npz")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handlers = {"tracks": _cmd_tracks, "modes": _cmd_modes, "calibrate": _cmd_calibrate, "run": _cmd_run}
+    try:
+        return handlers[args.verb](args)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

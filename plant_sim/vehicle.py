@@ -1,0 +1,379 @@
+"""The full-vehicle plant: body on the roll axis, four wheels on the linkage, dampers with their
+actuators, unilateral tires, end stops, and the vehicle's sensors and damper drivers on CAN.
+
+``VehiclePlant`` integrates ``plant_sim.dynamics`` at the fixed step ``plant.step_hz`` (RK4),
+deterministic for a given seed. Time is simulation time in seconds from the start (t = 0 at the
+static equilibrium on the flat lead-in of the track).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from firmware_py.codec import DAMPER_CMD, E2EReceiver, FrameDecoder, FrameEncoder
+from firmware_py.config import Config
+from firmware_py.damper import DamperCharacteristic
+from firmware_py.types import ControlMode
+
+from plant_sim import dynamics as dyn
+from plant_sim.kintables import Q_S, build_tables, evaluate
+from plant_sim.tracks import Track
+
+CORNERS = ("fl", "fr", "rl", "rr")
+DAMPER_MODELS = ("semi-active", "passive", "passive-ride", "passive-handling", "none")
+# Linear passive references: fractions of the per-corner heave critical damping at the wheel.
+ZETA_PASSIVE_RIDE = 0.3
+ZETA_PASSIVE_HANDLING = 0.7
+# Sensor frames of one cycle leave the gateway back to back: one 8-byte classic frame with
+# stuffing at 500 kbit/s takes ~0.25 ms on the wire.
+FRAME_SPACING_S = 0.25e-3
+SENSOR_PERIOD_S = 0.01
+MODE_REQ_EVERY = 10
+FINITE_DIFFERENCE_STEP_M = 1e-6
+
+
+@dataclass(frozen=True)
+class DegressivePassiveDamper:
+    """The "real" passive damper (THEORY.md §6: non-linear, degressive, rebound stiffer than
+    bump). Damper side (force along the strut per strut speed). Linear below the knee, a quarter
+    (bump) / a third (rebound) of that slope above it. Derived from the per-corner heave critical
+    damping at the wheel C_cr = 2 sqrt(k_eff m_corner) (29.6 kN s/m): low-speed bump 0.20 C_cr,
+    rebound 0.60 C_cr at the wheel, i.e. a bump/rebound split of 1:3 with a mean of 0.4 C_cr,
+    ordinary practice for heavy off-road vehicles; knees at 0.10 m/s (bump) and 0.15 m/s
+    (rebound) damper speed."""
+    bump_low_Ns_per_m: float
+    bump_high_Ns_per_m: float
+    rebound_low_Ns_per_m: float
+    rebound_high_Ns_per_m: float
+    knee_bump_m_per_s: float = 0.10
+    knee_rebound_m_per_s: float = 0.15
+
+    @classmethod
+    def for_vehicle(cls, critical_wheel_Ns_per_m: float, motion_ratio: float) -> "DegressivePassiveDamper":
+        to_damper = 1.0 / (motion_ratio * motion_ratio)
+        bump = 0.20 * critical_wheel_Ns_per_m * to_damper
+        rebound = 0.60 * critical_wheel_Ns_per_m * to_damper
+        return cls(bump, bump / 4.0, rebound, rebound / 3.0)
+
+    def force(self, strut_velocity_m_per_s: float) -> float:
+        """Force along the strut resisting compression (N) at strut velocity (compression +)."""
+        v = strut_velocity_m_per_s
+        if v >= 0.0:
+            if v <= self.knee_bump_m_per_s:
+                return self.bump_low_Ns_per_m * v
+            return self.bump_low_Ns_per_m * self.knee_bump_m_per_s + self.bump_high_Ns_per_m * (v - self.knee_bump_m_per_s)
+        if -v <= self.knee_rebound_m_per_s:
+            return self.rebound_low_Ns_per_m * v
+        return -(self.rebound_low_Ns_per_m * self.knee_rebound_m_per_s
+                 + self.rebound_high_Ns_per_m * (-v - self.knee_rebound_m_per_s))
+
+
+def actuator_natural_frequency_rad_s(bandwidth_hz: float) -> float:
+    """omega_n of a critically damped 2nd order whose -3 dB point is ``bandwidth_hz``:
+    |H(j w)| = wn^2 / (w^2 + wn^2) = 1/sqrt(2)  ->  w_3dB = wn sqrt(sqrt(2) - 1)."""
+    return 2.0 * math.pi * bandwidth_hz / math.sqrt(math.sqrt(2.0) - 1.0)
+
+
+class PlantRecorder:
+    """Samples of the plant at ``sample_rate_hz`` (every ``every`` integration steps).
+
+    Arrays (n samples): ``t``; ``heave_acc`` (m/s², CG), ``pitch_acc``, ``roll_acc`` (rad/s²);
+    ``sf_cg``, ``sf_seat``, ``sf_imu`` (n, 3) specific force in body axes (m/s², gravity
+    included); ``tire_force`` (n, 4) N; ``strut_defl`` (n, 4) m; ``end_stop_hit`` and
+    ``lift_off`` (n, 4) bool; ``current_delivered`` (n, 4) A; and every channel of
+    ``dynamics.REC_NAMES`` via ``channel(name)``. Constants: ``static_tire_load`` (4) N,
+    ``free_stroke_bump``/``free_stroke_rebound`` (4) m.
+    """
+
+    def __init__(self, every: int, step_hz: float, static_tire_load, free_bump, free_rebound):
+        self.every = every
+        self.sample_rate_hz = step_hz / every if every else 0.0
+        self.static_tire_load = np.asarray(static_tire_load, float)
+        self.free_stroke_bump = np.asarray(free_bump, float)
+        self.free_stroke_rebound = np.asarray(free_rebound, float)
+        self._buffer = np.zeros((1024, dyn.N_REC))
+        self.rows = 0
+
+    def reserve(self, extra_rows: int) -> np.ndarray:
+        need = self.rows + extra_rows
+        if need > self._buffer.shape[0]:
+            grown = np.zeros((max(need, 2 * self._buffer.shape[0]), dyn.N_REC))
+            grown[: self.rows] = self._buffer[: self.rows]
+            self._buffer = grown
+        return self._buffer
+
+    @property
+    def data(self) -> np.ndarray:
+        return self._buffer[: self.rows]
+
+    def channel(self, name: str) -> np.ndarray:
+        return self.data[:, dyn.REC[name]]
+
+    def _block(self, prefix: str, names) -> np.ndarray:
+        return np.stack([self.channel(f"{prefix}{n}") for n in names], axis=1)
+
+    t = property(lambda self: self.channel("t"))
+    heave_acc = property(lambda self: self.channel("zddot"))
+    pitch_acc = property(lambda self: self.channel("thetaddot"))
+    roll_acc = property(lambda self: self.channel("phiddot"))
+    sf_cg = property(lambda self: self._block("sf_cg_", "xyz"))
+    sf_seat = property(lambda self: self._block("sf_seat_", "xyz"))
+    sf_imu = property(lambda self: self._block("sf_imu_", "xyz"))
+    tire_force = property(lambda self: self._block("tire_force_", CORNERS))
+    strut_defl = property(lambda self: self._block("strut_defl_", CORNERS))
+    wheel_travel = property(lambda self: self._block("wheel_travel_", CORNERS))
+    current_delivered = property(lambda self: self._block("current_delivered_", CORNERS))
+    end_stop_force = property(lambda self: self._block("end_stop_force_", CORNERS))
+    end_stop_hit = property(lambda self: self.end_stop_force != 0.0)
+    lift_off = property(lambda self: self.tire_force <= 0.0)
+    energy = property(lambda self: self.channel("energy"))
+
+    def to_npz(self, path, **extra) -> None:
+        arrays = {name: self.data[:, i] for i, name in enumerate(dyn.REC_NAMES)}
+        np.savez_compressed(path, sample_rate_hz=self.sample_rate_hz, static_tire_load=self.static_tire_load,
+                            free_stroke_bump=self.free_stroke_bump, free_stroke_rebound=self.free_stroke_rebound,
+                            **arrays, **extra)
+
+
+class VehiclePlant:
+    """Full vehicle on a track. ``damper``: "semi-active" (currents from the controller through
+    the actuator), "passive" (the degressive real damper), "passive-ride" / "passive-handling"
+    (linear, zeta 0.3 / 0.7 of the heave critical damping at the wheel) or "none" (undamped,
+    for modal checks)."""
+
+    def __init__(self, config: Config, track: Track, speed_kmh: float | None = None, seed: int = 0,
+                 damper: str = "semi-active", record_hz: float = 500.0, mode_request: ControlMode = ControlMode.SKYHOOK_RA,
+                 command_timeout: bool = True, record_energy: bool = False):
+        if damper not in DAMPER_MODELS:
+            raise ValueError(f"damper must be one of {DAMPER_MODELS}, not {damper!r}")
+        if config.geometry is None:
+            raise ValueError("the configuration has no [geometry] section (firmware_py.kinematics missing)")
+        self.config, self.track, self.damper_model = config, track, damper
+        self.speed_kmh = track.speed_kmh if speed_kmh is None else float(speed_kmh)
+        self.seed = int(seed)
+        self.mode_request = ControlMode(mode_request)
+        self.command_timeout = command_timeout
+        v, s, d, pc = config.vehicle, config.suspension, config.damper, config.plant
+        self.step_s = 1.0 / pc.step_hz
+        self.tables = build_tables(config.geometry)
+        front, rear = self.tables
+        self.tc_design = np.array([front.tc_design, rear.tc_design])
+        x_f, x_r = front.tc_design[0], rear.tc_design[0]
+        wheelbase = x_f - x_r
+        g = v.gravity_m_per_s2
+        # Static corner loads on the springs from the moment balance about the CG.
+        spring_load = (v.mass_body_kg * g * (-x_r) / wheelbase / 2.0, v.mass_body_kg * g * x_f / wheelbase / 2.0)
+        wheel_mass = (v.mass_wheel_front_kg, v.mass_wheel_rear_kg)
+        mr_design = tuple(evaluate(t, Q_S, 0.0)[1] for t in self.tables)
+        k_wheel = (s.spring_rate_wheel_front_N_per_m, s.spring_rate_wheel_rear_N_per_m)
+        k_strut = tuple(k / (mr * mr) for k, mr in zip(k_wheel, mr_design))
+        spring_preload = tuple(f / (ks * mr) for f, ks, mr in zip(spring_load, k_strut, mr_design))
+        tire_static = tuple(f + m * g for f, m in zip(spring_load, wheel_mass))
+        self.static_tire_load = np.array([tire_static[0], tire_static[0], tire_static[1], tire_static[1]])
+        self.characteristic = DamperCharacteristic.from_config(d)
+        mr0 = self.characteristic.motion_ratio_nominal
+        kt = s.tire_stiffness_N_per_m
+        k_eff = k_wheel[0] * kt / (k_wheel[0] + kt)
+        corner_mass = spring_load[0] / g
+        self.critical_damping_wheel = 2.0 * math.sqrt(k_eff * corner_mass)
+        self.passive_damper = DegressivePassiveDamper.for_vehicle(self.critical_damping_wheel, mr0)
+        zeta = {"passive-ride": ZETA_PASSIVE_RIDE, "passive-handling": ZETA_PASSIVE_HANDLING}.get(damper, 0.0)
+        mode = {"semi-active": dyn.DAMPER_SEMI, "passive": dyn.DAMPER_DEGRESSIVE, "passive-ride": dyn.DAMPER_LINEAR,
+                "passive-handling": dyn.DAMPER_LINEAR, "none": dyn.DAMPER_NONE}[damper]
+        P = np.zeros(dyn.N_PARAMS)
+        P[dyn.P_MASS], P[dyn.P_G] = v.mass_body_kg, g
+        P[dyn.P_MW_F], P[dyn.P_MW_R] = wheel_mass
+        P[dyn.P_IXX], P[dyn.P_IYY] = v.inertia_xx_kg_m2, v.inertia_yy_kg_m2
+        P[dyn.P_KS_F], P[dyn.P_KS_R] = k_strut
+        P[dyn.P_SPRE_F], P[dyn.P_SPRE_R] = spring_preload
+        P[dyn.P_KT], P[dyn.P_CT] = kt, s.tire_damping_Ns_per_m
+        P[dyn.P_KSTOP], P[dyn.P_PSTOP] = s.end_stop_stiffness_N_per_m, s.end_stop_progression_per_m
+        P[dyn.P_WBUMP_F], P[dyn.P_WREB_F] = front.travel_at_bump_stop, front.travel_at_rebound_stop
+        P[dyn.P_WBUMP_R], P[dyn.P_WREB_R] = rear.travel_at_bump_stop, rear.travel_at_rebound_stop
+        P[dyn.P_KARB_F], P[dyn.P_KARB_R] = s.anti_roll_bar_rate_front_N_per_m, s.anti_roll_bar_rate_rear_N_per_m
+        P[dyn.P_TDEF_F], P[dyn.P_TDEF_R] = (f / kt for f in tire_static)
+        P[dyn.P_SPEED] = self.speed_kmh / 3.6
+        P[dyn.P_REAR_DELAY_X] = wheelbase
+        P[dyn.P_DAMPER_MODE] = mode
+        P[dyn.P_C_LIN] = zeta * self.critical_damping_wheel / (mr0 * mr0)
+        P[dyn.P_WN] = actuator_natural_frequency_rad_s(d.actuator_bandwidth_hz)
+        P[dyn.P_MR0] = mr0
+        pd = self.passive_damper
+        P[dyn.P_CB_LO], P[dyn.P_CB_HI] = pd.bump_low_Ns_per_m, pd.bump_high_Ns_per_m
+        P[dyn.P_CR_LO], P[dyn.P_CR_HI] = pd.rebound_low_Ns_per_m, pd.rebound_high_Ns_per_m
+        P[dyn.P_VK_B], P[dyn.P_VK_R] = pd.knee_bump_m_per_s, pd.knee_rebound_m_per_s
+        P[dyn.P_FD_STEP] = FINITE_DIFFERENCE_STEP_M
+        P[dyn.P_REC_ENERGY] = 1.0 if record_energy else 0.0
+        self.params = P
+        self._cur_bp = np.array(self.characteristic.current_A, float)
+        self._coef_bp = np.array(self.characteristic.coefficient_wheel_Ns_per_m, float)
+        self._track_z = np.ascontiguousarray(track._z)
+        self._track_dz = np.ascontiguousarray(track._dz)
+        self._imu = np.array(v.imu_position_m, float)
+        self._seat = np.array(v.seat_position_m, float)
+        self.state = np.zeros(dyn.N_STATE)
+        self.state[14:18] = d.deenergised_current_A
+        self.steps = 0
+        self._current_command = np.full(4, d.deenergised_current_A)
+        self._pending: list[tuple[float, np.ndarray]] = []
+        self._last_command_s: float | None = None
+        self._deenergised_at: float | None = None
+        self.recorder = PlantRecorder(max(1, int(round(pc.step_hz / record_hz))) if record_hz > 0 else 0, pc.step_hz,
+                                      self.static_tire_load,
+                                      [config.geometry.front.free_stroke_bump_m] * 2
+                                      + [config.geometry.rear.free_stroke_bump_m] * 2,
+                                      [config.geometry.front.free_stroke_rebound_m] * 2
+                                      + [config.geometry.rear.free_stroke_rebound_m] * 2)
+        # Bus side: one encoder (alive counters) per sender, E2E check of received commands.
+        self._encoder = FrameEncoder()
+        self._decoder = FrameDecoder()
+        self._e2e = E2EReceiver()
+        self.stats = {"damper_cmd_accepted": 0, "damper_cmd_discarded": 0, "frames_sent": 0}
+        seq = np.random.SeedSequence(self.seed)
+        self._noise = np.random.default_rng(seq.spawn(1)[0])
+        self._diag = np.zeros(dyn.N_DIAG)
+        self._xdot = np.zeros(dyn.N_STATE)
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        return self.steps * self.step_s
+
+    def _kernel_args(self):
+        front, rear = self.tables
+        return (self.params, front.travel_nodes, front.coef, rear.travel_nodes, rear.coef, self.tc_design,
+                self._cur_bp, self._coef_bp, self._track_z, self._track_dz, self.track._x0, self.track._dx)
+
+    def apply_currents(self, currents_A, t_s: float) -> None:
+        """Commanded currents (A, fl fr rl rr) reaching the damper drivers at t_s; they act from
+        the first integration step at or after t_s, through the actuator dynamics. Without a new
+        command for ``damper.command_hold_s`` the drivers de-energise."""
+        cmd = np.clip(np.asarray(currents_A, float), self.characteristic.current_min_A, self.characteristic.current_max_A)
+        self._pending.append((float(t_s), cmd))
+        self._pending.sort(key=lambda item: item[0])
+
+    def _command_schedule(self, t_end: float) -> tuple[np.ndarray, np.ndarray]:
+        """Command switching times within [now, t_end] including the driver's hold timeout."""
+        hold = self.config.damper.command_hold_s
+        off = np.full(4, self.config.damper.deenergised_current_A)
+        times, values = [-math.inf], [self._current_command.copy()]
+        keep = []
+        for t_cmd, cmd in self._pending:
+            if t_cmd > t_end:
+                keep.append((t_cmd, cmd))
+                continue
+            if self.command_timeout and self._last_command_s is not None and t_cmd > self._last_command_s + hold:
+                times.append(self._last_command_s + hold)
+                values.append(off)
+            times.append(t_cmd)
+            values.append(cmd)
+            self._last_command_s = t_cmd
+        if self.command_timeout and self._last_command_s is not None and self._last_command_s + hold <= t_end:
+            times.append(self._last_command_s + hold)
+            values.append(off)
+        self._pending = keep
+        return np.array(times), np.array(values)
+
+    def advance(self, t_end_s: float) -> None:
+        """Integrate with the fixed step up to the last step boundary <= t_end_s."""
+        n_target = int(math.floor(t_end_s / self.step_s + 1e-9))
+        n = n_target - self.steps
+        if n <= 0:
+            return
+        t0 = self.time_s
+        times, values = self._command_schedule(n_target * self.step_s)
+        rec = self.recorder
+        buffer = rec.reserve(n // rec.every + 1 if rec.every else 0)
+        rows, index = dyn.integrate(self.state, t0, n, self.step_s, *self._kernel_args(),
+                                    times, values, 0, buffer, rec.rows, rec.every, self.steps, self._imu, self._seat)
+        rec.rows = rows
+        self._current_command = values[index].copy()
+        self.steps = n_target
+
+    # ----------------------------------------------------------------------------------------
+    def evaluate_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """(xdot, diagnostics) at the current state."""
+        args = self._kernel_args()
+        dyn.derivative(self.time_s, self.state, self._xdot, *args, self._current_command, self._diag)
+        return self._xdot, self._diag
+
+    def total_energy(self) -> float:
+        args = self._kernel_args()
+        return float(dyn.energy(self.state, args[0], args[1], args[2], args[3], args[4], args[5],
+                                args[8], args[9], args[10], args[11], self.time_s))
+
+    def true_sensors(self) -> dict[str, np.ndarray]:
+        """Noise-free sensor values at the current state (SI units)."""
+        xdot, diag = self.evaluate_now()
+        x = self.state
+        sf = np.zeros(3)
+        dyn._specific_force(self._imu[0], self._imu[1], self._imu[2], diag[dyn.D_OX], diag[dyn.D_OY], diag[dyn.D_OZ],
+                            xdot[7], xdot[8], xdot[9], x[8], x[9], x[1], x[2], self.params[dyn.P_G], sf, 0)
+        rates = np.array([x[8], x[9] * math.cos(x[1]), -x[9] * math.sin(x[1])])
+        return {"strut_defl_m": diag[dyn.D_DEFL:dyn.D_DEFL + 4].copy(), "accel_m_per_s2": sf, "rate_rad_per_s": rates}
+
+    def sensor_frames(self, t_cycle_start: float) -> list[can.Message]:
+        """The vehicle's sensor frames of the cycle starting at t_cycle_start: the plant is first
+        advanced to the sampling instant t_cycle_start + plant.sensor_phase_s; STRUT_POS, IMU_ACCEL,
+        IMU_RATE then follow back to back (FRAME_SPACING_S), SUSP_MODE_REQ every 10th cycle."""
+        pc = self.config.plant
+        t_sample = t_cycle_start + pc.sensor_phase_s
+        self.advance(t_sample)
+        true = self.true_sensors()
+        rng = self._noise
+        strut_mm = true["strut_defl_m"] * 1e3 + rng.normal(0.0, pc.strut_noise_mm, 4) if pc.strut_noise_mm else true["strut_defl_m"] * 1e3
+        accel = true["accel_m_per_s2"] + np.asarray(pc.accel_bias_m_per_s2) + (
+            rng.normal(0.0, pc.accel_noise_m_per_s2, 3) if pc.accel_noise_m_per_s2 else 0.0)
+        rate = true["rate_rad_per_s"] + np.asarray(pc.gyro_bias_rad_per_s) + (
+            rng.normal(0.0, pc.gyro_noise_rad_per_s, 3) if pc.gyro_noise_rad_per_s else 0.0)
+        frames = [
+            ("STRUT_POS", {f"StrutDefl_{c.upper()}": v for c, v in zip(CORNERS, strut_mm)}),
+            ("IMU_ACCEL", dict(zip(("AccelX", "AccelY", "AccelZ"), accel))),
+            ("IMU_RATE", dict(zip(("RollRate", "PitchRate", "YawRate"), rate))),
+        ]
+        cycle = int(round(t_cycle_start / SENSOR_PERIOD_S))
+        if cycle % MODE_REQ_EVERY == 0:
+            frames.append(("SUSP_MODE_REQ", {"ModeReq": int(self.mode_request)}))
+        out = []
+        for k, (name, signals) in enumerate(frames):
+            frame_id, data = self._encoder.encode(name, self._saturate(name, signals))
+            out.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
+                                   timestamp=t_sample + k * FRAME_SPACING_S))
+        self.stats["frames_sent"] += len(out)
+        return out
+
+    def _saturate(self, name: str, signals: dict) -> dict:
+        """A sensor clips at the end of its range (the DBC range) rather than wrapping."""
+        msg = self._encoder.db.get_message_by_name(name)
+        out = {}
+        for key, value in signals.items():
+            sig = msg.get_signal_by_name(key)
+            if isinstance(value, int):
+                out[key] = value
+                continue
+            out[key] = float(min(max(float(value), sig.minimum), sig.maximum))
+        return out
+
+    def on_frame(self, msg: can.Message, t_s: float | None = None) -> bool:
+        """A frame from the bus. DAMPER_CMD is E2E-checked and decoded; a bad one is discarded and
+        counted as a real driver would. The command acts from ``t_s`` (simulation time; default
+        the frame's timestamp, which must then be in simulation time). Returns True when a
+        command was accepted."""
+        if msg.arbitration_id != DAMPER_CMD or msg.is_error_frame or msg.is_remote_frame:
+            return False
+        status = self._e2e.check(msg.arbitration_id, bytes(msg.data))
+        if not status.accepted:
+            self.stats["damper_cmd_discarded"] += 1
+            return False
+        values = self._decoder.decode(msg.arbitration_id, bytes(msg.data))
+        currents = [values[f"Current_{c.upper()}"] for c in CORNERS]
+        self.stats["damper_cmd_accepted"] += 1
+        self.apply_currents(currents, float(msg.timestamp) if t_s is None else float(t_s))
+        return True
+
+    @property
+    def e2e_counters(self):
+        return self._e2e.counters.get(DAMPER_CMD)
