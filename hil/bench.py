@@ -894,6 +894,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cycles", type=int, default=None, help=f"loop cycles (default {DEFAULT_CYCLES})")
     p.add_argument("--replay-minutes", type=float, default=None,
                    help=f"length of the generated replay log (default {DEFAULT_REPLAY_MINUTES:g})")
+    p.add_argument("--plant-seconds", type=float, default=None,
+                   help=f"simulated seconds per plant run (default {PLANT_SECONDS:g}, --quick {QUICK_PLANT_SECONDS:g})")
     p.add_argument("--repeats", type=int, default=DEFAULT_REPEATS,
                    help="replay/baseline pairs and plant runs (medians are reported)")
     p.add_argument("--seed", type=int, default=1)
@@ -926,7 +928,7 @@ def main(argv: list[str] | None = None) -> int:
     cycles = args.cycles or (QUICK_CYCLES if args.quick else DEFAULT_CYCLES)
     minutes = args.replay_minutes or (QUICK_REPLAY_MINUTES if args.quick else DEFAULT_REPLAY_MINUTES)
     result = run_benchmark(config, cycles=cycles, replay_minutes=minutes,
-                           plant_seconds=QUICK_PLANT_SECONDS if args.quick else PLANT_SECONDS,
+                           plant_seconds=args.plant_seconds or (QUICK_PLANT_SECONDS if args.quick else PLANT_SECONDS),
                            repeats=args.repeats, seed=args.seed, progress=not args.quiet)
     text = json.dumps(result, indent=1)
     if args.out is not None:

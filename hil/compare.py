@@ -62,11 +62,26 @@ def _run_one(job: tuple) -> tuple[str, str, dict]:
     return case_key, controller, metrics
 
 
+def run_dir(out_dir: Path, case_key: str, controller: str) -> Path:
+    return out_dir / "runs" / case_key.replace("@", "_at_") / controller
+
+
+def load_matrix(out_dir: Path, cases, controllers) -> dict[str, dict[str, dict]]:
+    """The metrics of runs already on disk (to rebuild tables and charts without re-running)."""
+    results: dict[str, dict[str, dict]] = {c: {} for c in cases}
+    for c in cases:
+        for k in controllers:
+            path = run_dir(out_dir, c, k) / "metrics.json"
+            if path.exists():
+                results[c][k] = json.loads(path.read_text("utf-8"))
+    return results
+
+
 def run_matrix(config, cases, controllers, out_dir: Path, *, duration_s: float | None, seed: int,
                jobs: int | None, desc: str) -> dict[str, dict[str, dict]]:
     """Run every (case, controller) into ``out_dir/runs/<case>/<controller>``; returns
     results[case][controller] = metrics."""
-    jobs_list = [(config, c, k, duration_s, seed, str(out_dir / "runs" / c.replace("@", "_at_") / k))
+    jobs_list = [(config, c, k, duration_s, seed, str(run_dir(out_dir, c, k)))
                  for c in cases for k in controllers]
     results: dict[str, dict[str, dict]] = {c: {} for c in cases}
     workers = max(1, min(jobs or os.cpu_count() or 1, len(jobs_list)))
@@ -236,19 +251,24 @@ def bar_charts(results: dict[str, dict[str, dict]], out_dir: Path, controllers=C
 
 
 def damper_curves(config, out_dir: Path) -> str:
-    """The passive dampers' force-velocity curves over the semi-active range ([T] figure 40)."""
+    """The passive dampers' force-velocity curves over the semi-active range ([T] figure 40),
+    from the plant's own damper models (so the plot is what the plant simulates)."""
     from firmware_py.damper import DamperCharacteristic  # noqa: PLC0415
-    from plant_sim.passive import passive_damper  # noqa: PLC0415
-    v = np.linspace(-1.0, 1.0, 401)
+    from plant_sim import vehicle  # noqa: PLC0415
+    from plant_sim.tracks import make_track  # noqa: PLC0415
+    v_ext = np.linspace(-1.0, 1.0, 401)   # damper extension velocity (rebound +)
     semi = DamperCharacteristic.from_config(config.damper)
-    soft = np.array([semi.damper_force(semi.current_min_A, x) for x in v])
-    firm = np.array([semi.damper_force(semi.current_max_A, x) for x in v])
-    band = (np.minimum(soft, firm), np.maximum(soft, firm))
-    curves = {}
-    for name in ("passive", "passive-ride", "passive-handling"):
-        damper = passive_damper(config, name)
-        curves[name] = np.array([damper.force(x) for x in v])
-    report.damper_curve_plot(v, curves, out_dir / "damper_force_velocity.png", band)
+    # Tension in the damper (rebound +): -damper_force, as damper_force opposes extension.
+    soft = np.array([-semi.damper_force(semi.current_min_A, x) for x in v_ext])
+    firm = np.array([-semi.damper_force(semi.current_max_A, x) for x in v_ext])
+    plant = vehicle.VehiclePlant(config, make_track("bump-sym", 0), damper="passive", record_hz=0)
+    mr0 = semi.motion_ratio_nominal
+    # The passive damper's force() takes compression speed and returns the force resisting it.
+    curves = {"passive": np.array([-plant.passive_damper.force(-x) for x in v_ext])}
+    for name, zeta in (("passive-ride", vehicle.ZETA_PASSIVE_RIDE), ("passive-handling", vehicle.ZETA_PASSIVE_HANDLING)):
+        c_damper = zeta * plant.critical_damping_wheel / (mr0 * mr0)
+        curves[name] = c_damper * v_ext
+    report.damper_curve_plot(v_ext, curves, out_dir / "damper_force_velocity.png", (soft, firm))
     return "damper_force_velocity.png"
 
 
@@ -262,6 +282,7 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -
     charts = bar_charts(results, out_dir, controllers)
     charts.append(damper_curves(config, out_dir))
     ref = load_reference()
+    meta = {**meta, "provenance": provenance(config)}
     header = [f"# {meta['title']}", "",
               f"Ours (this project's plant and controllers, seed {meta['seed']}, "
               f"{meta['duration_note']}) with the reference's value in brackets: {ref['source']}.",
@@ -276,6 +297,19 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -
     (out_dir / f"{meta['name']}.md").write_text(text, "utf-8")
     result["markdown"] = text
     return result
+
+
+def provenance(config) -> dict:
+    """What produced these numbers: the configuration's digest and the digest of the plant,
+    controller and harness sources (the comparison is only meaningful for a fixed code state)."""
+    import hashlib  # noqa: PLC0415
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.sha256()
+    for package in ("firmware_py", "plant_sim", "hil"):
+        for path in sorted((root / package).rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode())
+            digest.update(path.read_bytes())
+    return {"config_sha256": config.sha256, "sources_sha256": digest.hexdigest()}
 
 
 def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1) -> dict:
@@ -313,6 +347,10 @@ def demo_table(results: dict[str, dict[str, dict]]) -> str:
 def run_demo(config, out_dir: Path, *, jobs: int | None = None, seed: int = 1) -> dict:
     results = run_matrix(config, list(DEMO_CASES), CONTROLLERS, out_dir, duration_s=DEMO_DURATION_S,
                          seed=seed, jobs=jobs, desc="demo")
+    return demo_outputs(config, results, out_dir, seed)
+
+
+def demo_outputs(config, results, out_dir: Path, seed: int) -> dict:
     meta = {"name": "demo", "title": "Demo: passive vs sky-cg vs sky-ra", "seed": seed,
             "duration_note": "each track's full duration"}
     result = _write_outputs(results, out_dir, config=config, controllers=CONTROLLERS, meta=meta)

@@ -213,17 +213,21 @@ def decode_status(db, data: bytes, t_s: float, on_wire: bool = True) -> StatusSa
     if len(data) != 8:
         return None
     values = db.get_message_by_frame_id(SUSP_STATUS).decode(data, decode_choices=False, scaling=True)
+    if int(values["State"]) not in ControllerState._value2member_map_:
+        return None
     flags = frozenset(name for name in STATUS_FLAGS if int(values[name]))
     return StatusSample(float(t_s), ControllerState(int(values["State"])),
                         int(values["ActiveMode"]), flags, on_wire)
 
 
 def read_status(log_path: str | Path, db=None) -> list[StatusSample]:
-    """Every SUSP_STATUS in a candump log (as written by the harness), in log order."""
+    """Every SUSP_STATUS the controller sent (Tx) in a candump log, in log order. Frames with
+    that ID received from elsewhere (a foreign node, an injected flood) are not the controller's."""
     db = db or load_database()
     out = []
     for msg in can.LogReader(str(log_path)):
-        if msg.arbitration_id == SUSP_STATUS and not msg.is_error_frame and not msg.is_remote_frame:
+        if (msg.arbitration_id == SUSP_STATUS and not msg.is_rx and not msg.is_extended_id
+                and not msg.is_error_frame and not msg.is_remote_frame):
             sample = decode_status(db, bytes(msg.data), msg.timestamp)
             if sample is not None:
                 out.append(sample)
@@ -392,7 +396,8 @@ class FaultInjector:
 
     def _flood(self, index: int, fault: FaultSpec, t_s: float) -> list[can.Message]:
         """Flood frames on the 1 ms grid up to one control period ahead of this frame."""
-        next_t = self._flood_next_t.get(index, max(fault.start_s, t_s))
+        # The 1 kHz grid starts at the onset (at most one period before the first frame seen).
+        next_t = self._flood_next_t.get(index, max(fault.start_s, t_s - 0.01))
         horizon = min(fault.end_s, t_s + 0.01)
         out = []
         while next_t < horizon:

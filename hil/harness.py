@@ -45,7 +45,7 @@ import numpy as np
 
 from firmware_py.types import ControlMode
 from hil import metrics as metrics_mod
-from hil.record import BusTrace, RunRecord, read_bus_trace
+from hil.record import RunRecord, first_sensor_time, read_bus_trace
 from hil.tap import TO_CONTROLLER, TO_PLANT, Tap, TapCounter
 
 PASSIVE_CONTROLLERS = ("passive", "passive-ride", "passive-handling")
@@ -155,7 +155,12 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES}
         lockstep = {}
 
-    trace = read_bus_trace(log_path)
+    origin = 0.0
+    if bus != "virtual":
+        # A wall-clock capture: its first STRUT_POS is cycle 0's sensor frame (at the sensor phase).
+        first = first_sensor_time(log_path)
+        origin = 0.0 if first is None else first - float(config.plant.sensor_phase_s)
+    trace = read_bus_trace(log_path, origin)
     result = metrics_mod.run_metrics(record, trace, controller=controller, track=track,
                                      speed_kmh=speed, duration_s=duration, seed=seed,
                                      settle_s=settle, **timing_kwargs)

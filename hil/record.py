@@ -53,14 +53,17 @@ class BusTrace:
     total_frames: int = 0
 
 
-def read_bus_trace(log_path: Path) -> BusTrace:
-    """Parse a candump log written by the harness (python-can ``can.LogReader``, cantools decode)."""
+def read_bus_trace(log_path: Path, time_origin_s: float = 0.0) -> BusTrace:
+    """Parse a candump log written by the harness (python-can ``can.LogReader``, cantools decode).
+    ``time_origin_s`` is subtracted from every timestamp (a wall-clock capture onto simulation
+    time)."""
     decoder = FrameDecoder()
     sensor: dict[int, list[float]] = {STRUT_POS: [], IMU_ACCEL: [], IMU_RATE: []}
     cmd_t, cmd_i, st_t, st_s, st_ov, st_late = [], [], [], [], [], []
     per_id: dict[str, int] = {}
     total = 0
     for msg in can.LogReader(str(log_path)):
+        msg.timestamp -= time_origin_s
         total += 1
         key = f"0x{msg.arbitration_id:03X}"
         per_id[key] = per_id.get(key, 0) + 1
@@ -83,3 +86,11 @@ def read_bus_trace(log_path: Path) -> BusTrace:
         status_t=np.asarray(st_t), status_state=st_s,
         status_overrun_count=np.asarray(st_ov), status_lateness_max_ms=np.asarray(st_late),
         frames_per_id=dict(sorted(per_id.items())), total_frames=total)
+
+
+def first_sensor_time(log_path: Path) -> float | None:
+    """Timestamp of the first STRUT_POS in a log (where a wall-clock capture's cycle 0 is)."""
+    for msg in can.LogReader(str(log_path)):
+        if msg.arbitration_id == STRUT_POS:
+            return msg.timestamp
+    return None

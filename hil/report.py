@@ -151,15 +151,16 @@ def damper_curve_plot(velocity_m_per_s: np.ndarray, curves: dict[str, np.ndarray
     semi-active range shaded between its softest and firmest setting."""
     fig, ax = plt.subplots(figsize=(8, 5.5), constrained_layout=True)
     if band is not None:
-        lo, hi = band
+        soft, firm = band
+        lo, hi = np.minimum(soft, firm), np.maximum(soft, firm)
         ax.fill_between(velocity_m_per_s, lo / 1000.0, hi / 1000.0, color="tab:blue", alpha=0.15,
                         label="semi-active range (c_min ... c_max)")
     for name, force in curves.items():
         ax.plot(velocity_m_per_s, force / 1000.0, lw=1.5, label=name, color=CONTROLLER_COLOURS.get(name))
     ax.axhline(0, color="k", lw=0.6)
     ax.axvline(0, color="k", lw=0.6)
-    ax.set_xlabel("damper velocity [m/s] (extension +)")
-    ax.set_ylabel("damper force [kN] (along the strut, opposing the velocity)")
+    ax.set_xlabel("damper velocity [m/s] (rebound/extension +, bump/compression -)")
+    ax.set_ylabel("damper force [kN] (tension +)")
     ax.set_title("damper force-velocity characteristic at the damper")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9)

@@ -77,6 +77,8 @@ N_REC = len(REC_NAMES)
 D_TIRE, D_DEFL, D_TRAVEL, D_DVEL, D_DFORCE, D_STOP = 0, 4, 8, 12, 16, 20
 D_OUT, D_OY, D_OZ, D_IXX, D_IYY, D_OX, D_RC = 24, 25, 26, 27, 28, 29, 30
 N_DIAG = 31
+# xdot, diagnostics and the IMU's specific force at the end of an integration call.
+N_FINAL = 22 + N_DIAG + 3
 # Scratch vector of one evaluation (travels, road, forces, RA frame).
 WORK_SIZE = 48
 
@@ -505,10 +507,11 @@ def _specific_force(p0, p1, p2, ox, oy, oz, zdd, pdd, tdd, pd, td, phi, th, g, o
 @njit(cache=True)
 def integrate(x, t0, n_steps, h, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
               track_z, track_dz, track_x0, track_dx, cmd_times, cmd_values, cmd_index,
-              rec, rec_row, rec_every, step_index, imu, seat):
+              rec, rec_row, rec_every, step_index, imu, seat, final):
     """n_steps of classical RK4 from t0 (state x updated in place). Commanded currents switch at
     the first step boundary at or after each cmd_times[k]. A row is recorded at the end of every
-    step whose global index is a multiple of rec_every. Returns (rec_row, cmd_index)."""
+    step whose global index is a multiple of rec_every; ``final`` (N_FINAL) receives the
+    evaluation at the end state. Returns (rec_row, cmd_index)."""
     k1 = np.empty(N_STATE)
     k2 = np.empty(N_STATE)
     k3 = np.empty(N_STATE)
@@ -530,8 +533,6 @@ def integrate(x, t0, n_steps, h, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_b
             i_cmd[i] = cmd_values[cmd_index, i]
         # Recording at the end of a step and stage 1 of the next are the same evaluation.
         recording = n > 0 and rec_every > 0 and (step_index + n) % rec_every == 0 and rec_row < rec.shape[0]
-        if n == n_steps and not recording:
-            break
         derivative_ws(t, x, k1, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_bp, coef_bp,
                       track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
         if recording:
@@ -554,6 +555,13 @@ def integrate(x, t0, n_steps, h, P, nodes_f, coef_f, nodes_r, coef_r, tc0, cur_b
                       track_z, track_dz, track_x0, track_dx, i_cmd, diag, work, dw, geo, mats)
         for j in range(N_STATE):
             x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    # The evaluation at the end state serves the sensors: xdot, diagnostics, specific force at the IMU.
+    for j in range(N_STATE):
+        final[j] = k1[j]
+    for j in range(N_DIAG):
+        final[N_STATE + j] = diag[j]
+    _specific_force(imu[0], imu[1], imu[2], diag[D_OX], diag[D_OY], diag[D_OZ], k1[N_Q], k1[N_Q + 1],
+                    k1[N_Q + 2], x[N_Q + 1], x[N_Q + 2], x[1], x[2], P[P_G], final, N_STATE + N_DIAG)
     return rec_row, cmd_index
 
 

@@ -43,6 +43,9 @@ class TrackSpec:
     description: str
     length_m: float
     builder: Callable[["TrackSpec", np.random.Generator], tuple[np.ndarray, np.ndarray, float]] = field(repr=False)
+    # Name of the random stream (with the seed): the ISO 8608 classes share one, so for a seed
+    # they are the same road scaled by 2 per class.
+    stream: str = ""
 
 
 class Track:
@@ -189,13 +192,14 @@ class NaturalFrequencyTrack:
         return self.frequency_hz * self.wavelength_m * 3.6
 
 
-# THEORY.md §8 table; amplitudes are ours (heave/pitch/roll: 15 mm long waves; wheel hop: 5 mm
-# short waves, whose 0.5 m wavelength is still far longer than the tire contact).
+# THEORY.md §8 table; amplitudes are ours, set so the passive heave r.m.s. on the heave and
+# wheel-hop tracks is of the order of [T]'s (0.30 and 2.65 m/s²): heave 6 mm; pitch and roll
+# 15 mm; wheel hop 14 mm (its 0.5 m wavelength is still far longer than the tire contact).
 NF_TRACKS = {
-    "nf-heave": NaturalFrequencyTrack(0.94, 3.0, 0.015, False),
+    "nf-heave": NaturalFrequencyTrack(0.94, 3.0, 0.006, False),
     "nf-pitch": NaturalFrequencyTrack(0.87, 2.0, 0.015, False),
     "nf-roll": NaturalFrequencyTrack(1.33, 3.0, 0.015, True),
-    "nf-wheelhop": NaturalFrequencyTrack(8.95, 0.5, 0.005, False),
+    "nf-wheelhop": NaturalFrequencyTrack(8.95, 0.5, 0.014, False),
 }
 
 
@@ -252,7 +256,8 @@ def _specs() -> dict[str, TrackSpec]:
                            "on the left track at 10 m", 30.0, _bump_builder(False)))
     for cls in "ABCDEFGH":
         specs.append(TrackSpec(f"iso8608-{cls}", 10.0, f"ISO 8608 class {cls} random road, "
-                               f"G(0.1/m) = {ISO8608_GD_N0[cls] * 1e6:.0f}e-6 m^3, 100 m", 100.0, _iso_builder(cls)))
+                               f"G(0.1/m) = {ISO8608_GD_N0[cls] * 1e6:.0f}e-6 m^3, 100 m", 100.0, _iso_builder(cls),
+                               stream="iso8608"))
     return {s.name: s for s in specs}
 
 
@@ -265,7 +270,7 @@ def make_track(name: str, seed: int = 0, speed_kmh: float | None = None) -> Trac
         spec = TRACKS[name]
     except KeyError:
         raise ValueError(f"unknown track {name!r} (known: {', '.join(TRACKS)})") from None
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _stable_hash(name)]))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), _stable_hash(spec.stream or name)]))
     left, right, dx = spec.builder(spec, rng)
     speed = spec.default_speed_kmh if speed_kmh is None else float(speed_kmh)
     return Track(name, 0.0, dx, left, right, spec.length_m, speed, spec.description)

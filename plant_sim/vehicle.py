@@ -231,11 +231,14 @@ class VehiclePlant:
         self._encoder = FrameEncoder()
         self._decoder = FrameDecoder()
         self._e2e = E2EReceiver()
+        self._ranges: dict[str, dict[str, tuple[float, float]]] = {}
         self.stats = {"damper_cmd_accepted": 0, "damper_cmd_discarded": 0, "frames_sent": 0}
         seq = np.random.SeedSequence(self.seed)
         self._noise = np.random.default_rng(seq.spawn(1)[0])
         self._diag = np.zeros(dyn.N_DIAG)
         self._xdot = np.zeros(dyn.N_STATE)
+        self._final = np.zeros(dyn.N_FINAL)
+        self._final_at_step = -1
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -288,10 +291,12 @@ class VehiclePlant:
         rec = self.recorder
         buffer = rec.reserve(n // rec.every + 1 if rec.every else 0)
         rows, index = dyn.integrate(self.state, t0, n, self.step_s, *self._kernel_args(),
-                                    times, values, 0, buffer, rec.rows, rec.every, self.steps, self._imu, self._seat)
+                                    times, values, 0, buffer, rec.rows, rec.every, self.steps, self._imu, self._seat,
+                                    self._final)
         rec.rows = rows
         self._current_command = values[index].copy()
         self.steps = n_target
+        self._final_at_step = n_target
 
     # ----------------------------------------------------------------------------------------
     def evaluate_now(self) -> tuple[np.ndarray, np.ndarray]:
@@ -307,13 +312,21 @@ class VehiclePlant:
 
     def true_sensors(self) -> dict[str, np.ndarray]:
         """Noise-free sensor values at the current state (SI units)."""
-        xdot, diag = self.evaluate_now()
+        if self._final_at_step != self.steps:
+            xdot, diag = self.evaluate_now()
+            self._final[:dyn.N_STATE] = xdot
+            self._final[dyn.N_STATE:dyn.N_STATE + dyn.N_DIAG] = diag
+            x = self.state
+            dyn._specific_force(self._imu[0], self._imu[1], self._imu[2], diag[dyn.D_OX], diag[dyn.D_OY],
+                                diag[dyn.D_OZ], xdot[7], xdot[8], xdot[9], x[8], x[9], x[1], x[2],
+                                self.params[dyn.P_G], self._final, dyn.N_STATE + dyn.N_DIAG)
+            self._final_at_step = self.steps
         x = self.state
-        sf = np.zeros(3)
-        dyn._specific_force(self._imu[0], self._imu[1], self._imu[2], diag[dyn.D_OX], diag[dyn.D_OY], diag[dyn.D_OZ],
-                            xdot[7], xdot[8], xdot[9], x[8], x[9], x[1], x[2], self.params[dyn.P_G], sf, 0)
+        f = self._final
+        defl = f[dyn.N_STATE + dyn.D_DEFL:dyn.N_STATE + dyn.D_DEFL + 4].copy()
+        sf = f[dyn.N_STATE + dyn.N_DIAG:].copy()
         rates = np.array([x[8], x[9] * math.cos(x[1]), -x[9] * math.sin(x[1])])
-        return {"strut_defl_m": diag[dyn.D_DEFL:dyn.D_DEFL + 4].copy(), "accel_m_per_s2": sf, "rate_rad_per_s": rates}
+        return {"strut_defl_m": defl, "accel_m_per_s2": sf, "rate_rad_per_s": rates}
 
     def sensor_frames(self, t_cycle_start: float) -> list[can.Message]:
         """The vehicle's sensor frames of the cycle starting at t_cycle_start: the plant is first
@@ -347,14 +360,17 @@ class VehiclePlant:
 
     def _saturate(self, name: str, signals: dict) -> dict:
         """A sensor clips at the end of its range (the DBC range) rather than wrapping."""
-        msg = self._encoder.db.get_message_by_name(name)
+        ranges = self._ranges.get(name)
+        if ranges is None:
+            msg = self._encoder.db.get_message_by_name(name)
+            ranges = self._ranges[name] = {s.name: (s.minimum, s.maximum) for s in msg.signals}
         out = {}
         for key, value in signals.items():
-            sig = msg.get_signal_by_name(key)
             if isinstance(value, int):
                 out[key] = value
                 continue
-            out[key] = float(min(max(float(value), sig.minimum), sig.maximum))
+            lo, hi = ranges[key]
+            out[key] = min(max(float(value), lo), hi)
         return out
 
     def on_frame(self, msg: can.Message, t_s: float | None = None) -> bool:

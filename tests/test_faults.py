@@ -145,7 +145,11 @@ def test_fault_kind_in_closed_loop(kind, tmp_path, baseline):
     else:
         assert report["worst_state"] == "ACTIVE"
     final = injector.status[-1]
-    assert final.state == ControllerState.ACTIVE and not final.flags
+    assert final.state == ControllerState.ACTIVE
+    # FaultE2E reports an error within the last e2e_window_frames of any ID: for SUSP_MODE_REQ
+    # (100 ms) that window is 2 s long, so it may still be set at the end of the run.
+    lingering = {"FaultE2E"} if SUSP_MODE_REQ in KINDS[kind].ids and expect.flag == "FaultE2E" else set()
+    assert final.flags <= lingering
 
     # Within its stroke: no end-stop contact, and a comfortable margin to the stops.
     assert metrics["end_stop_hits_total"] == 0
@@ -214,14 +218,20 @@ def _check_log(kind, fault, tmp_path, injector, baseline):
         else:
             assert tx and all(not e2e_p01_check(bytearray(m.data), DAMPER_CMD,
                                                 data_id_mode=E2E_P01_DATAID_BOTH) for m in tx)
-    if kind in ("loss-mode", "mode-invalid", "cmd-loss", "cmd-crc"):
+    if kind in ("loss-mode", "mode-invalid"):
         # The mode is kept and the controller's decisions do not change at all.
         assert _commands(frames, 0.0, fault.end_s + 1.0) == \
             _commands(baseline["log"], 0.0, fault.end_s + 1.0)
+    if kind in ("loss-mode", "mode-invalid", "unknown-flood", "cmd-loss", "cmd-crc"):
+        # State, mode and flags as in the fault-free run (ModeReq faults: FaultRange aside).
+        def view(status):
+            return [(round(s.t_s, 6), s.state, s.active_mode, s.flags - {"FaultRange"})
+                    for s in status]
+        assert view(injector.status) == view(baseline["status"])
     # The log written by the harness and the tap's view agree on the controller's status.
     logged = read_status(tmp_path / "can.log")
-    assert [(s.t_s, s.state, s.flags) for s in logged] == \
-        [(s.t_s, s.state, s.flags) for s in injector.status if s.on_wire]
+    assert [(round(s.t_s, 6), s.state, s.flags) for s in logged] == \
+        [(round(s.t_s, 6), s.state, s.flags) for s in injector.status if s.on_wire]
 
 
 def test_two_faults_in_one_run_are_reported_separately(tmp_path):

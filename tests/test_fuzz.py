@@ -1,0 +1,308 @@
+"""Property tests of the controller's receive path and of the configuration loader.
+
+Whatever arrives on the bus (any ID, 11 or 29 bit, any length including CAN FD's 64, any payload,
+any timestamp including NaN, inf, negative and going backwards, any counter sequence, error and
+remote frames), fed to ``ControllerCore.on_frame`` + ``cycle`` directly or through
+``FrameTrigger``: no exception escapes, every cycle returns an E2E-valid, decodable DAMPER_CMD and
+SUSP_STATUS with currents inside the damper's range, and the state machine only takes the
+documented transitions (runtime.py: INIT -> ACTIVE/DEGRADED/SAFE, ACTIVE <-> DEGRADED,
+ACTIVE/DEGRADED -> SAFE, SAFE -> ACTIVE/DEGRADED no earlier than the recovery debounce, never
+back to INIT).
+
+The normal run uses a few hundred examples per property; the ``slow`` variants use 10^5.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+
+import pytest
+from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_protect
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_py.codec import (COUNTER_SIGNAL, CRC_SIGNAL, DAMPER_CMD, SUSP_STATUS, E2EReceiver,
+                               FrameDecoder, load_database, received_frame_ids, sent_frame_ids)
+from firmware_py.config import ConfigError, default_config_text, load_config
+from firmware_py.damper import DamperCharacteristic
+from firmware_py.runtime import ControllerCore
+from firmware_py.scheduler import FrameTrigger
+from firmware_py.types import ControllerState
+
+CONFIG = load_config()
+DB = load_database()
+P = CONFIG.runtime.period_s
+DEBOUNCE = CONFIG.supervision.recovery_debounce_s
+DAMPER = DamperCharacteristic.from_config(CONFIG.damper)
+RECEIVED = sorted(received_frame_ids(DB))
+KNOWN = sorted(received_frame_ids(DB) | sent_frame_ids(DB))
+MESSAGES = {m.frame_id: m for m in DB.messages}
+DECODER = FrameDecoder(DB)
+
+S, A, D, I = ControllerState.SAFE, ControllerState.ACTIVE, ControllerState.DEGRADED, ControllerState.INIT
+ALLOWED = {(I, A), (I, D), (I, S), (A, D), (D, A), (A, S), (D, S), (S, A), (S, D)}
+
+FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SLOW = settings(max_examples=100_000, deadline=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _quiet_logs():
+    logging.disable(logging.WARNING)
+    yield
+    logging.disable(logging.NOTSET)
+
+
+# ------------------------------------------------------------------------------------------------
+# strategies
+# ------------------------------------------------------------------------------------------------
+timestamps = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-1.0, 5.0),
+    st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf, 1e-300, 1e300]))
+
+
+@st.composite
+def valid_frames(draw):
+    """A frame of a received ID, DBC-encoded with arbitrary in-range signals and E2E-protected with
+    an arbitrary alive counter (so counter sequences repeat, skip and restart)."""
+    fid = draw(st.sampled_from(RECEIVED))
+    msg = MESSAGES[fid]
+    values = {}
+    for sig in msg.signals:
+        if sig.name in (CRC_SIGNAL, COUNTER_SIGNAL):
+            continue
+        raw = draw(st.integers(round((sig.minimum - sig.offset) / sig.scale),
+                               round((sig.maximum - sig.offset) / sig.scale)))
+        values[sig.name] = raw
+    values[CRC_SIGNAL] = 0
+    values[COUNTER_SIGNAL] = draw(st.integers(0, 14))
+    data = bytearray(msg.encode(values, scaling=False, padding=False, strict=True))
+    e2e_p01_protect(data, fid, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+    if draw(st.integers(0, 9)) == 0:
+        data[draw(st.integers(0, 7))] ^= 1 << draw(st.integers(0, 7))   # one flipped bit
+    return ("frame", fid, bytes(data), draw(timestamps), False, False, False)
+
+
+@st.composite
+def raw_frames(draw):
+    extended = draw(st.booleans())
+    fid = draw(st.one_of(st.sampled_from(KNOWN),
+                         st.integers(0, 0x1FFFFFFF if extended else 0x7FF)))
+    data = draw(st.one_of(st.binary(min_size=0, max_size=8), st.binary(min_size=64, max_size=64)))
+    return ("frame", fid, data, draw(timestamps), extended,
+            draw(st.integers(0, 15)) == 0, draw(st.integers(0, 15)) == 0)
+
+
+steps = st.lists(st.one_of(valid_frames(), raw_frames(), st.just(("cycle",)),
+                           st.integers(1, 80).map(lambda n: ("cycles", n))),
+                 min_size=1, max_size=60)
+
+
+# ------------------------------------------------------------------------------------------------
+# checks
+# ------------------------------------------------------------------------------------------------
+class OutputChecker:
+    """Every cycle's frames: IDs, length, E2E sequence, decodable, currents in range."""
+
+    def __init__(self):
+        self.e2e = E2EReceiver()
+
+    def check(self, core: ControllerCore, frames) -> None:
+        assert [fid for fid, _ in frames] == [DAMPER_CMD, SUSP_STATUS]
+        for fid, data in frames:
+            assert len(data) == 8
+            assert self.e2e.check(fid, data).accepted
+        cmd = DECODER.decode(DAMPER_CMD, frames[0][1])
+        currents = [cmd[f"Current_{c}"] for c in ("FL", "FR", "RL", "RR")]
+        assert all(DAMPER.current_min_A - 1e-9 <= c <= DAMPER.current_max_A + 1e-9 for c in currents)
+        status = DECODER.decode(SUSP_STATUS, frames[1][1])
+        assert ControllerState(int(status["State"])) == core.state
+        assert int(status["ActiveMode"]) in (0, 1, 2)
+        if core.state != A and core.state != D:
+            assert currents == pytest.approx([CONFIG.damper.fail_safe_current_A] * 4, abs=1e-3)
+
+
+def check_transitions(core: ControllerCore) -> None:
+    entered_safe = None
+    previous = I
+    for tr in core.transitions:
+        assert tr.from_state == previous, "transition records must chain"
+        assert (tr.from_state, tr.to_state) in ALLOWED, (tr.from_state, tr.to_state, tr.cause)
+        if tr.to_state == S:
+            entered_safe = tr.t_s
+        elif tr.from_state == S and math.isfinite(entered_safe):
+            assert tr.t_s - entered_safe >= DEBOUNCE - 1e-6, tr
+        previous = tr.to_state
+    assert previous == core.state
+
+
+def run_direct(sequence) -> ControllerCore:
+    core = ControllerCore(CONFIG)
+    checker = OutputChecker()
+    k = 0
+    for step in sequence:
+        if step[0] == "frame":
+            _, fid, data, t, ext, err, rtr = step
+            core.on_frame(fid, data, t, is_extended=ext, is_error_frame=err, is_remote=rtr)
+        else:
+            for _ in range(1 if step[0] == "cycle" else step[1]):
+                k += 1
+                checker.check(core, core.cycle(k * P))
+    k += 1
+    checker.check(core, core.cycle(k * P))
+    check_transitions(core)
+    return core
+
+
+def run_trigger(sequence) -> ControllerCore:
+    core = ControllerCore(CONFIG)
+    trigger = FrameTrigger(core, P)
+    checker = OutputChecker()
+    horizon = 0.0
+    for step in sequence:
+        if step[0] == "frame":
+            _, fid, data, t, ext, err, rtr = step
+            results = trigger.feed(fid, data, t, is_extended=ext, is_error_frame=err, is_remote=rtr)
+        else:
+            horizon += P * (1 if step[0] == "cycle" else step[1])
+            results = trigger.advance_to(horizon)
+        for _, frames in results:
+            checker.check(core, frames)
+    check_transitions(core)
+    return core
+
+
+# ------------------------------------------------------------------------------------------------
+# receive path
+# ------------------------------------------------------------------------------------------------
+@FAST
+@given(steps)
+def test_receive_path_direct(sequence):
+    run_direct(sequence)
+
+
+@FAST
+@given(steps)
+def test_receive_path_through_frame_trigger(sequence):
+    run_trigger(sequence)
+
+
+@FAST
+@given(st.lists(st.one_of(valid_frames(), raw_frames()), max_size=40), timestamps)
+def test_silence_after_anything_ends_in_safe(frames, t_last):
+    """Whatever came before (including a frame stamped NaN or inf), once the bus stays silent the
+    essential frames time out: the controller must be SAFE (or still INIT) within the timeout."""
+    core = ControllerCore(CONFIG)
+    for _, fid, data, t, ext, err, rtr in frames:
+        core.on_frame(fid, data, t, is_extended=ext, is_error_frame=err, is_remote=rtr)
+    timeout = CONFIG.supervision.timeout_cycles * P
+    t = 10.0
+    for k in range(int(round(timeout / P)) + 2):
+        core.cycle(t + k * P)
+    assert core.state in (S, I), [(tr.from_state, tr.to_state, tr.cause) for tr in core.transitions]
+
+
+@pytest.mark.slow
+@SLOW
+@given(steps)
+def test_receive_path_direct_slow(sequence):
+    run_direct(sequence)
+
+
+@pytest.mark.slow
+@SLOW
+@given(steps)
+def test_receive_path_through_frame_trigger_slow(sequence):
+    run_trigger(sequence)
+
+
+# ------------------------------------------------------------------------------------------------
+# configuration loading
+# ------------------------------------------------------------------------------------------------
+def _leaf_keys(table: dict, prefix: str = "") -> list[tuple[str, ...]]:
+    out = []
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out += [(k,) + sub for sub in _leaf_keys(v)]
+        else:
+            out.append((k,))
+    return out
+
+
+DEFAULTS = tomllib.loads(default_config_text())
+KEYS = _leaf_keys(DEFAULTS)
+
+toml_scalars = st.one_of(
+    st.booleans(), st.integers(-(2 ** 63), 2 ** 63 - 1), st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20), st.sampled_from(["safe", "sky-cg", "sky-ra", "virtual", "socketcan", ""]))
+toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(
+    st.lists(inner, max_size=5), st.dictionaries(st.text(max_size=8), inner, max_size=3)), max_leaves=8)
+
+
+def _override(path: tuple[str, ...], value) -> dict:
+    out: dict = value
+    for part in reversed(path):
+        out = {part: out}
+    return out
+
+
+def _near_default(path):
+    node = DEFAULTS
+    for part in path:
+        node = node[part]
+    return node
+
+
+def check_config_value(path: tuple[str, ...], value) -> None:
+    key = ".".join(path)
+    try:
+        load_config(overrides=_override(path, value))
+    except ConfigError as exc:
+        section = path[0]
+        # The key itself, one of its elements, or (cross-field checks) a key of the same section.
+        assert exc.key == key or exc.key.startswith(key + "[") or exc.key.startswith(key + ".") \
+            or exc.key.startswith(section + "."), (key, exc.key, str(exc))
+        assert exc.key in str(exc) and repr(exc.value) in str(exc)
+
+
+@FAST
+@given(st.sampled_from(KEYS), toml_values)
+def test_config_any_value_is_a_config_or_a_config_error(path, value):
+    check_config_value(path, value)
+
+
+@FAST
+@given(st.sampled_from(KEYS), st.data())
+def test_config_perturbed_defaults(path, data):
+    """Values near the shipped ones (the same type, scaled, negated, an element dropped or added)
+    probe the range and cross-field checks rather than the type checks."""
+    default = _near_default(path)
+    if isinstance(default, bool):
+        value = data.draw(st.one_of(st.booleans(), st.integers(0, 1)))
+    elif isinstance(default, (int, float)):
+        factor = data.draw(st.sampled_from([-1.0, 0.0, 0.5, 2.0, 10.0, 1e6, math.nan]))
+        value = type(default)(default * factor) if math.isfinite(factor) else factor
+    elif isinstance(default, list):
+        choice = data.draw(st.integers(0, 3))
+        value = list(default)
+        if choice == 0 and value:
+            value.pop(data.draw(st.integers(0, len(value) - 1)))
+        elif choice == 1:
+            value.append(value[-1] if value else 0)
+        elif choice == 2 and value:
+            value.reverse()
+        elif value and isinstance(value[0], (int, float)) and not isinstance(value[0], bool):
+            value[0] = -abs(value[0]) - 1
+    else:
+        value = data.draw(st.text(max_size=10))
+    check_config_value(path, value)
+
+
+@pytest.mark.slow
+@SLOW
+@given(st.sampled_from(KEYS), toml_values)
+def test_config_any_value_slow(path, value):
+    check_config_value(path, value)

@@ -1,0 +1,37 @@
+"""``python -m hil``: verbs, argument checks, the guarded delegation to other modules."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import hil.__main__ as cli
+
+
+def test_help_lists_every_verb(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for verb in ("run", "compare", "demo", "vcan-vm", "bench"):
+        assert verb in out
+
+
+def test_missing_delegated_module_is_a_clear_error(monkeypatch, capsys):
+    monkeypatch.setitem(cli.DELEGATED, "bench", ("hil.no_such_module_for_test", "x"))
+    assert cli.main(["bench"]) == 2
+    assert "hil.no_such_module_for_test" in capsys.readouterr().err
+
+
+def test_unknown_controller_is_refused(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["run", "--controller", "ground-hook", "--track", "iso-rough", "--out", "x"])
+    assert exc.value.code == 2
+
+
+def test_run_verb_writes_metrics(tmp_path, capsys):
+    assert cli.main(["run", "--controller", "passive-ride", "--track", "bump-sym", "--duration", "2",
+                     "--out", str(tmp_path)]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["controller"] == "passive-ride" and metrics["duration_s"] == 2.0
+    assert (tmp_path / "report.png").exists()
