@@ -13,13 +13,17 @@ python-can writes (the ASC ``date`` header) is replaced by the log's first cycle
 
 Reading is streamed (constant memory) and tolerant, per format:
 
-- candump ``.log`` and ``.asc`` (text; also ``.log.gz``/``.asc.gz``): python-can's own reader runs
-  on a line source that counts lines; a line the reader cannot parse is reported with its line
-  number and skipped, and the same reader goes on with the next line (for ASC its header state,
-  number base and trigger-block start time, is kept). Lines that are not frames (comments,
-  statistics, unknown events) are ignored by python-can, not reported. ASC is read with absolute
-  timestamps (the trigger block's start time + relative time), so a candump log converted to ASC
-  keeps its cycle grid.
+- candump ``.log`` (also ``.log.gz``): a line in candump's own form (``(sec.usec) channel
+  ID#DATA`` with an optional direction, classic data frame with a 3- or 8-digit ID) is parsed
+  by a fast path that gives exactly what python-can's ``CanutilsLogReader`` gives for it; any
+  other line goes to python-can's reader itself. A line that reader cannot parse is reported with
+  its line number and skipped.
+- ``.asc`` (also ``.asc.gz``): python-can's own reader runs on a line source that counts lines; a
+  line the reader cannot parse is reported with its line number and skipped, and the same reader
+  goes on with the next line (its header state, number base and trigger-block start time, is
+  kept). Lines that are not frames (comments, statistics, unknown events) are ignored by
+  python-can, not reported. ASC is read with absolute timestamps (the trigger block's start time
+  + relative time), so a candump log converted to ASC keeps its cycle grid.
 - ``.blf``: the file's objects are walked here with python-can's parser for each log container;
   a damaged container (bad zlib data) or object (bad signature, truncated) is reported with its
   file offset and the number of frames read so far, and reading resumes at the next ``LOBJ``
@@ -34,12 +38,15 @@ timestamp, as python-can's writers do: the live runtime never sees time run back
 from __future__ import annotations
 
 import argparse
+import binascii
 import collections
 import datetime
 import gzip
+import io
 import json
 import math
 import os
+import re
 import struct
 import sys
 import time
@@ -136,12 +143,89 @@ def _format_suffix(path: Path) -> str:
     return suffixes[-1] if suffixes else ""
 
 
+# ------------------------------------------------------------------------------------------
+# candump -L: fast path for canonical lines, python-can for the rest
+# ------------------------------------------------------------------------------------------
+# candump's own output: "(1700000000.123456) vcan0 110#0011223344556677" with an optional " R"
+# or " T". Channel: printable ASCII without spaces (str.split() and bytes.split() agree on it).
+_CANDUMP_LINE = re.compile(
+    rb"\(([0-9]+\.[0-9]+)\) ([!-~]+) ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#((?:[0-9A-Fa-f]{2}){0,8})"
+    rb"(?: ([RrTt]))?\r?\n?")
+_CAN_ERR_FLAG = 0x20000000
+_CAN_ERR_BUSERROR = 0x00000080
+_RX_MARKS = (None, b"R", b"r")
+
+
+def _candump_fast(line: bytes):
+    """(timestamp, can_id, data, is_extended, is_rx, channel bytes) of a canonical candump line,
+    or None: then python-can's reader decides. Error frames (ID with CAN_ERR_FLAG and
+    CAN_ERR_BUSERROR) also go to python-can."""
+    m = _CANDUMP_LINE.fullmatch(line)
+    if m is None:
+        return None
+    stamp, channel, ident, data, direction = m.groups()
+    can_id = int(ident, 16)
+    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:
+        return None
+    return (float(stamp), can_id & 0x1FFFFFFF, binascii.unhexlify(data), len(ident) > 3,
+            direction in _RX_MARKS, channel)
+
+
+def _candump_slow(line: str) -> can.Message | None:
+    """python-can's CanutilsLogReader on one line (None for a line it skips); raises what it
+    raises."""
+    reader = can.CanutilsLogReader(io.StringIO(line))
+    try:
+        return next(iter(reader), None)
+    finally:
+        reader.stop()
+
+
+def _candump_message(parsed) -> can.Message:
+    timestamp, can_id, data, extended, is_rx, channel_bytes = parsed
+    channel = channel_bytes.decode("ascii")
+    return can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=extended,
+                       is_remote_frame=False, is_fd=False, is_rx=is_rx, bitrate_switch=False,
+                       error_state_indicator=False, dlc=len(data), data=bytearray(data),
+                       channel=int(channel) if channel.isdigit() else channel)
+
+
+def _read_candump(path: Path, report: ReadReport, as_messages: bool) -> Iterator:
+    """Messages (``as_messages``) or replay records (see ``_records``) of a candump log."""
+    with _open_binary(path) as f:
+        line_no = 0
+        fast = _candump_fast
+        for raw in f:
+            line_no += 1
+            report.bytes_read += len(raw)
+            parsed = fast(raw)
+            if parsed is not None:
+                if as_messages:
+                    yield _candump_message(parsed)
+                else:
+                    yield (parsed[0], parsed[1], parsed[2], parsed[3], False, False)
+                continue
+            text = raw.decode("utf-8", "replace")
+            try:
+                msg = _candump_slow(text)
+            except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's
+                report.add(f"line {line_no}", f"{type(exc).__name__}: {exc}", text.strip())
+                continue
+            if msg is not None:
+                yield msg if as_messages else _record(msg)
+
+
+def _record(msg: can.Message) -> tuple:
+    return (msg.timestamp, msg.arbitration_id, msg.data or b"", msg.is_extended_id,
+            msg.is_error_frame, msg.is_remote_frame)
+
+
 def _read_text(path: Path, kind: str, report: ReadReport) -> Iterator[can.Message]:
-    source = _LineSource(_open_binary(path), report)
     if kind == ".log":
-        reader = can.CanutilsLogReader(source)
-    else:
-        reader = can.ASCReader(source, relative_timestamp=False)
+        yield from _read_candump(path, report, as_messages=True)
+        return
+    source = _LineSource(_open_binary(path), report)
+    reader = can.ASCReader(source, relative_timestamp=False)
     while True:
         try:
             for msg in reader:
@@ -150,9 +234,8 @@ def _read_text(path: Path, kind: str, report: ReadReport) -> Iterator[can.Messag
         except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's
             report.add(f"line {source.line_no}", f"{type(exc).__name__}: {exc}",
                        source.last_line.strip())
-            if kind == ".asc":
-                # The next iteration must not parse a header again: keep base and start time.
-                reader._extract_header = lambda: None  # noqa: SLF001
+            # The next iteration must not parse a header again: keep base and start time.
+            reader._extract_header = lambda: None  # noqa: SLF001
         if source.closed:
             return
 
@@ -281,6 +364,16 @@ def _read_generic(path: Path, report: ReadReport) -> Iterator[can.Message]:
         reader.stop()
 
 
+def _records(path: Path, report: ReadReport) -> Iterator[tuple]:
+    """What the replay needs of each frame, as a tuple (timestamp, arbitration_id, data,
+    is_extended, is_error_frame, is_remote_frame): candump lines on the fast path never become
+    a can.Message (its construction costs more than the parse)."""
+    kind = _format_suffix(path)
+    if kind == ".log":
+        return _read_candump(path, report, as_messages=False)
+    return map(_record, read_log(path, report))
+
+
 def read_log(path: str | os.PathLike, report: ReadReport | None = None) -> Iterator[can.Message]:
     """Messages of any python-can log, streamed; malformed input goes to ``report``."""
     path = Path(path)
@@ -398,7 +491,8 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
     result.core = core
     trigger = FrameTrigger(core, config.runtime.period_s)
     own_ids = sent_frame_ids(core.db)
-    messages = read_log(in_path, result.read)
+    records = _records(in_path, result.read)
+    feed = trigger.feed
     bar = _progress_bar(in_path, progress)
     writer = None
     reuse = False
@@ -410,24 +504,22 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
     n = 0
     wall = time.perf_counter()
     try:
-        for msg in messages:
+        for t, frame_id, data, extended, error, remote in records:
             n += 1
             if bar is not None and n % PROGRESS_EVERY_FRAMES == 0:
                 bar.update(result.read.bytes_read - bar.n)
-            if msg.is_error_frame:
+            if error:
                 result.error_frames += 1
-            elif msg.is_remote_frame:
+            elif remote:
                 result.remote_frames += 1
-            elif msg.is_extended_id:
+            elif extended:
                 result.extended_frames += 1
             else:
-                frame_id = msg.arbitration_id
                 if frame_id in own_ids:
                     # not an input; its time stamp (cycle time or reception) is not checked
                     result.own_frames_skipped[frame_id] += 1
                     continue
                 frames_read[frame_id] += 1
-            t = msg.timestamp
             if t < last_t:
                 result.backwards_timestamps += 1
                 if result.backwards_timestamps <= MALFORMED_SHOWN:
@@ -437,10 +529,7 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
             last_t = t
             if result.first_timestamp is None:
                 result.first_timestamp = t
-            cycles = trigger.feed(msg.arbitration_id, msg.data or b"", t,
-                                  is_extended=msg.is_extended_id,
-                                  is_error_frame=msg.is_error_frame,
-                                  is_remote=msg.is_remote_frame)
+            cycles = feed(frame_id, data, t, extended, error, remote)
             if not cycles:
                 continue
             if writer is None and out_path is not None:

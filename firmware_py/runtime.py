@@ -53,6 +53,13 @@ from firmware_py.types import CORNERS, ControllerState, ControlMode, SupervisedI
 
 log = logging.getLogger("firmware_py.runtime")
 
+_E2E_OK = E2EStatus.OK
+_E2E_INITIAL = E2EStatus.INITIAL
+_INIT, _ACTIVE, _DEGRADED, _SAFE = (ControllerState.INIT, ControllerState.ACTIVE,
+                                    ControllerState.DEGRADED, ControllerState.SAFE)
+_MODE_SAFE = ControlMode.SAFE
+_MODE_BY_VALUE = {int(m): m for m in ControlMode}
+
 LATENESS_MAX_MS = 655.35      # CycleLatenessMax saturates at its DBC maximum
 OVERRUN_COUNT_MAX = 65535
 CURRENT_MAX_A = 4.095
@@ -71,6 +78,13 @@ class Fault(enum.IntFlag):
     MODE_UNAVAILABLE = 1 << 9
     CONTROL_LAW_ERROR = 1 << 10
 
+
+(_F_STRUT_TIMEOUT, _F_IMU_TIMEOUT, _F_E2E, _F_RANGE, _F_OVERRUN, _F_BUS_ERROR, _F_KINEMATICS,
+ _F_MODE_REQ_TIMEOUT, _F_MODE_UNAVAILABLE, _F_CONTROL_LAW_ERROR) = (
+    int(f) for f in (Fault.STRUT_TIMEOUT, Fault.IMU_TIMEOUT, Fault.E2E, Fault.RANGE, Fault.OVERRUN,
+                     Fault.BUS_ERROR, Fault.KINEMATICS, Fault.MODE_REQ_TIMEOUT,
+                     Fault.MODE_UNAVAILABLE, Fault.CONTROL_LAW_ERROR))
+_FAULT_BY_VALUE: dict[int, Fault] = {}
 
 STATUS_FAULT_SIGNALS = (
     (Fault.STRUT_TIMEOUT, "FaultStrutTimeout"), (Fault.IMU_TIMEOUT, "FaultImuTimeout"),
@@ -179,6 +193,28 @@ class ControllerCore:
         self._mode_req_was_present = False
         self._reported_unavailable_mode: ControlMode | None = None
         self._received_ids = self.supervisor.received_ids
+        # Hot-path views of the supervisor and the status frame layout, resolved once.
+        sup = self.supervisor
+        self._strut_monitors = tuple(sup.signals[n] for n in STRUT_SIGNALS)
+        self._imu_monitors = tuple(sup.signals[n] for n in ACCEL_SIGNALS + RATE_SIGNALS)
+        self._essential_frames = tuple(sup.frames[f] for f in (STRUT_POS, IMU_ACCEL, IMU_RATE))
+        self._strut_valid = [False, False, False, False]
+        self._inputs_buffer = SupervisedInputs(t_s=0.0)
+        self._fail_safe_currents = (self.fail_safe_current_A,) * 4
+        command_names = self.encoder.codecs[DAMPER_CMD].value_names
+        order = tuple(command_names.index(f"Current_{c.upper()}") for c in CORNERS)
+        self._command_order = None if order == (0, 1, 2, 3) else order
+        status_names = self.encoder.codecs[SUSP_STATUS].value_names
+        self._status_values: list[float] = [0] * len(status_names)
+        self._status_fault_slots = tuple((int(bit), status_names.index(name))
+                                         for bit, name in STATUS_FAULT_SIGNALS)
+        self._status_state = status_names.index("State")
+        self._status_mode = status_names.index("ActiveMode")
+        self._status_overruns = status_names.index("OverrunCount")
+        self._status_lateness = status_names.index("CycleLatenessMax")
+        if len(status_names) != len(self._status_fault_slots) + 4:
+            raise ValueError(f"SUSP_STATUS signals {status_names} are not the ones this runtime "
+                             "fills")
         if self.active_mode != self.requested_mode:
             self._report_unavailable(self.requested_mode)
 
@@ -202,8 +238,9 @@ class ControllerCore:
             stats.ignored_ids[frame_id] += 1
             return
         stats.frames_in[frame_id] += 1
-        status = self.supervisor.on_frame(frame_id, bytes(data), timestamp)
-        if status.accepted:
+        # bytes, bytearray or memoryview: the supervisor copies nothing it keeps
+        status = self.supervisor.on_frame(frame_id, data, timestamp)
+        if status is _E2E_OK or status is _E2E_INITIAL:
             stats.frames_accepted[frame_id] += 1
             if frame_id == SUSP_MODE_REQ:
                 self._on_mode_request(timestamp)
@@ -211,7 +248,7 @@ class ControllerCore:
                 for m in self.supervisor.monitors_of(frame_id):
                     if m.fault is not None:
                         stats.plausibility[m.fault.value] += 1
-        elif status is not E2EStatus.REPEATED:
+        elif status is not E2EStatus.REPEATED and log.isEnabledFor(logging.DEBUG):
             log.debug("frame 0x%03X discarded: %s", frame_id, status.value,
                       extra={"fields": {"event": "e2e", "id": frame_id, "status": status.value}})
 
@@ -258,16 +295,28 @@ class ControllerCore:
                 stats.mode_req_lost += 1
         self._update_mode(t_s)
 
-        strut_valid = [sup.signal_valid(name, t_s) for name in STRUT_SIGNALS]
-        imu_ok_now = all(sup.signals[n].raw is not None and sup.signals[n].fault is None
-                         for n in ACCEL_SIGNALS + RATE_SIGNALS)
-        frames_ok_now = all(sup.frames[f].available and not sup.frames[f].lost
-                            for f in (STRUT_POS, IMU_ACCEL, IMU_RATE))
+        strut_valid = self._strut_valid
+        for j, m in enumerate(self._strut_monitors):
+            strut_valid[j] = m.raw is not None and m.validity.valid(t_s)
+        imu_ok_now = True
+        for m in self._imu_monitors:
+            if m.raw is None or m.fault is not None:
+                imu_ok_now = False
+                break
+        frames_ok_now = True
+        for frame in self._essential_frames:
+            if frame.last_accepted_t is None or frame.lost:
+                frames_ok_now = False
+                break
         inputs = self._inputs(t_s, strut_valid)
         self.last_inputs = inputs
 
-        safe_causes = self._safe_causes(t_s, strut_valid)
-        self._decide_state(t_s, safe_causes, self._degraded_causes(t_s, strut_valid), strut_valid)
+        # What the inputs say is computed once; only the law's verdicts (its health, the
+        # kinematics) can change between the two decisions of this cycle.
+        input_causes = self._input_causes(t_s, strut_valid)
+        corner_causes = self._corner_causes(strut_valid)
+        self._decide_state(t_s, input_causes + self._law_causes(t_s),
+                           corner_causes + self._kinematics_causes(t_s), strut_valid)
 
         # The law runs whenever its inputs are usable, whatever the state, so its filters see
         # every sample: step() where its currents are used (ACTIVE/DEGRADED with a control mode),
@@ -275,8 +324,8 @@ class ControllerCore:
         law_output = None
         law_fed = False
         if self.control_law is not None and frames_ok_now and imu_ok_now and sum(strut_valid) >= 3:
-            uses_output = (self.active_mode != ControlMode.SAFE
-                           and self.state in (ControllerState.ACTIVE, ControllerState.DEGRADED))
+            uses_output = (self.active_mode is not _MODE_SAFE
+                           and (self.state is _ACTIVE or self.state is _DEGRADED))
             law_output, law_fed = self._run_law(inputs, t_s, uses_output)
             if law_output is not None:
                 self.last_output = law_output
@@ -285,9 +334,8 @@ class ControllerCore:
                 else:
                     self._kinematics.fault(t_s)
             if law_output is not None or not law_fed:
-                safe_causes = self._safe_causes(t_s, strut_valid)
-                self._decide_state(t_s, safe_causes, self._degraded_causes(t_s, strut_valid),
-                                   strut_valid)
+                self._decide_state(t_s, input_causes + self._law_causes(t_s),
+                                   corner_causes + self._kinematics_causes(t_s), strut_valid)
         self._law_fed_previous_cycle = law_fed
         if law_output is None:
             # Nobody asked the map this cycle: the kinematics verdict is unknown, not bad.
@@ -364,9 +412,9 @@ class ControllerCore:
             log.warning("SUSP_MODE_REQ lost: keeping mode %s", self.requested_mode.name,
                         extra={"fields": {"event": "mode_req_lost", "t_s": t_s}})
         self._mode_req_was_present = present
-        if present and raw in ControlMode._value2member_map_:
-            mode = ControlMode(raw)
-            if mode != self.requested_mode:
+        mode = _MODE_BY_VALUE.get(raw) if present else None
+        if mode is not None:
+            if mode is not self.requested_mode:
                 log.info("mode request %s -> %s", self.requested_mode.name, mode.name,
                          extra={"fields": {"event": "mode", "t_s": t_s, "from": self.requested_mode.name,
                                            "to": mode.name}})
@@ -378,14 +426,21 @@ class ControllerCore:
         self.active_mode = active
 
     def _inputs(self, t_s: float, strut_valid: list[bool]) -> SupervisedInputs:
-        sig = self.supervisor.signals
+        """The cycle's inputs, written into the one SupervisedInputs the core owns (overwritten
+        every cycle: the law copies what it keeps)."""
+        inputs = self._inputs_buffer
+        inputs.t_s = t_s
         # An invalid corner carries its last plausible value: the law ignores it for control but
         # may still need a number for the map lookup.
-        struts = [sig[n].last_plausible * 1e-3 for n in STRUT_SIGNALS]
-        return SupervisedInputs(
-            t_s=t_s, strut_defl_m=struts, strut_valid=list(strut_valid),
-            accel_m_per_s2=[sig[n].physical for n in ACCEL_SIGNALS],
-            rate_rad_per_s=[sig[n].physical for n in RATE_SIGNALS])
+        struts, valid = inputs.strut_defl_m, inputs.strut_valid
+        for j, m in enumerate(self._strut_monitors):
+            struts[j] = m.last_plausible * 1e-3
+            valid[j] = strut_valid[j]
+        accel, rates = inputs.accel_m_per_s2, inputs.rate_rad_per_s
+        a0, a1, a2, r0, r1, r2 = self._imu_monitors
+        accel[0], accel[1], accel[2] = a0.physical, a1.physical, a2.physical
+        rates[0], rates[1], rates[2] = r0.physical, r1.physical, r2.physical
+        return inputs
 
     def _run_law(self, inputs: SupervisedInputs, t_s: float, uses_output: bool):
         """(output or None, fed): ``fed`` is False when the law raised."""
@@ -412,37 +467,50 @@ class ControllerCore:
         return output, True
 
     def _safe_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
-        sup = self.supervisor
+        """Why the controller must be SAFE now (empty: it need not)."""
+        return self._input_causes(t_s, strut_valid) + self._law_causes(t_s)
+
+    def _input_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
         causes = []
-        for frame_id in (STRUT_POS, IMU_ACCEL, IMU_RATE):
-            frame = sup.frames[frame_id]
-            if not frame.available:
+        for frame in self._essential_frames:
+            if frame.last_accepted_t is None:
                 causes.append(f"{frame.name} not received")
-            elif not frame.deadline.valid(t_s):
+                continue
+            if not frame.deadline.valid(t_s):
                 causes.append(f"{frame.name} lost" if frame.lost else f"{frame.name} recovering")
-            if frame.available and not frame.e2e.valid(t_s):
+            if not frame.e2e.valid(t_s):
                 causes.append(f"{frame.name} E2E errors persisting")
-        for name in ACCEL_SIGNALS + RATE_SIGNALS:
-            if sup.signals[name].raw is not None and not sup.signal_valid(name, t_s):
-                causes.append(self._signal_cause(name))
-        invalid = [i for i, ok in enumerate(strut_valid) if not ok]
-        if len(invalid) >= 2:
-            causes.append(f"{len(invalid)} struts invalid: "
-                          + ", ".join(self._signal_cause(STRUT_SIGNALS[i]) for i in invalid))
+        for m in self._imu_monitors:
+            if m.raw is not None and not m.validity.valid(t_s):
+                causes.append(self._signal_cause(m.name))
+        if not (strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]):
+            invalid = [i for i, ok in enumerate(strut_valid) if not ok]
+            if len(invalid) >= 2:
+                causes.append(f"{len(invalid)} struts invalid: "
+                              + ", ".join(self._signal_cause(STRUT_SIGNALS[i]) for i in invalid))
         if not self._bus.valid(t_s):
             causes.append(f"bus error: {self._bus_error_reason}")
         if not self._overrun.valid(t_s):
             causes.append("overruns persisting")
-        if not self._law_health.valid(t_s):
-            causes.append(f"control law error: {self._law_error_text}")
         return causes
 
+    def _law_causes(self, t_s: float) -> list[str]:
+        if self._law_health.valid(t_s):
+            return []
+        return [f"control law error: {self._law_error_text}"]
+
     def _degraded_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
-        causes = [f"corner {CORNERS[i]}: {self._signal_cause(STRUT_SIGNALS[i])}"
-                  for i, ok in enumerate(strut_valid) if not ok]
-        if not self._kinematics.valid(t_s):
-            causes.append("kinematics outside the map")
-        return causes
+        """Why the controller runs DEGRADED (given no SAFE cause)."""
+        return self._corner_causes(strut_valid) + self._kinematics_causes(t_s)
+
+    def _corner_causes(self, strut_valid: list[bool]) -> list[str]:
+        if strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]:
+            return []
+        return [f"corner {CORNERS[i]}: {self._signal_cause(STRUT_SIGNALS[i])}"
+                for i, ok in enumerate(strut_valid) if not ok]
+
+    def _kinematics_causes(self, t_s: float) -> list[str]:
+        return [] if self._kinematics.valid(t_s) else ["kinematics outside the map"]
 
     def _signal_cause(self, name: str) -> str:
         m = self.supervisor.signals[name]
@@ -453,7 +521,7 @@ class ControllerCore:
     def _decide_state(self, t_s: float, safe_causes: list[str], degraded_causes: list[str],
                       strut_valid: list[bool]) -> None:
         state = self.state
-        if state == ControllerState.INIT:
+        if state is _INIT:
             # Every input valid, including all four struts; kinematics outside the map is not an
             # input fault and leaves INIT for DEGRADED.
             if not safe_causes and all(strut_valid):
@@ -464,14 +532,14 @@ class ControllerCore:
                 self._transition(t_s, target, cause)
             return
         if safe_causes:
-            if state != ControllerState.SAFE:
+            if state is not _SAFE:
                 self._transition(t_s, ControllerState.SAFE, "; ".join(safe_causes))
             return
         if degraded_causes:
-            if state != ControllerState.DEGRADED:
+            if state is not _DEGRADED:
                 self._transition(t_s, ControllerState.DEGRADED, "; ".join(degraded_causes))
             return
-        if state != ControllerState.ACTIVE:
+        if state is not _ACTIVE:
             cause = ("inputs valid for the recovery debounce" if state == ControllerState.SAFE
                      else "degraded cause cleared")
             self._transition(t_s, ControllerState.ACTIVE, cause)
@@ -486,38 +554,42 @@ class ControllerCore:
         self.state = to_state
 
     def _fault_flags(self, t_s: float) -> Fault:
+        # Plain int arithmetic: each IntFlag operation costs an enum construction.
         sup = self.supervisor
-        flags = Fault(0)
-        strut = sup.frames[STRUT_POS]
-        if strut.lost:
-            flags |= Fault.STRUT_TIMEOUT
-        if sup.frames[IMU_ACCEL].lost or sup.frames[IMU_RATE].lost:
-            flags |= Fault.IMU_TIMEOUT
+        frames = sup.frames
+        flags = 0
+        if frames[STRUT_POS].lost:
+            flags |= _F_STRUT_TIMEOUT
+        if frames[IMU_ACCEL].lost or frames[IMU_RATE].lost:
+            flags |= _F_IMU_TIMEOUT
         if sup.e2e_error_present():
-            flags |= Fault.E2E
+            flags |= _F_E2E
         mode_raw = sup.mode_request()
-        if sup.implausible_now() or (mode_raw is not None
-                                     and mode_raw not in ControlMode._value2member_map_):
-            flags |= Fault.RANGE
+        if sup.any_implausible() or (mode_raw is not None and mode_raw not in _MODE_BY_VALUE):
+            flags |= _F_RANGE
         if self._overrun_times:
-            flags |= Fault.OVERRUN
+            flags |= _F_OVERRUN
         if not self._bus.valid(t_s):
-            flags |= Fault.BUS_ERROR
+            flags |= _F_BUS_ERROR
         if not self._kinematics.ok_now:
-            flags |= Fault.KINEMATICS
-        if sup.frames[SUSP_MODE_REQ].lost:
-            flags |= Fault.MODE_REQ_TIMEOUT
-        if self.active_mode != self.requested_mode:
-            flags |= Fault.MODE_UNAVAILABLE
+            flags |= _F_KINEMATICS
+        if frames[SUSP_MODE_REQ].lost:
+            flags |= _F_MODE_REQ_TIMEOUT
+        if self.active_mode is not self.requested_mode:
+            flags |= _F_MODE_UNAVAILABLE
         if not self._law_health.valid(t_s):
-            flags |= Fault.CONTROL_LAW_ERROR
-        return flags
+            flags |= _F_CONTROL_LAW_ERROR
+        fault = _FAULT_BY_VALUE.get(flags)
+        if fault is None:
+            fault = _FAULT_BY_VALUE[flags] = Fault(flags)
+        return fault
 
     def _currents(self, law_output, strut_valid: list[bool]) -> tuple[float, float, float, float]:
         fail_safe = self.fail_safe_current_A
-        if (self.state not in (ControllerState.ACTIVE, ControllerState.DEGRADED)
-                or self.active_mode == ControlMode.SAFE or law_output is None):
-            return (fail_safe,) * 4
+        state = self.state
+        if ((state is not _ACTIVE and state is not _DEGRADED)
+                or self.active_mode is _MODE_SAFE or law_output is None):
+            return self._fail_safe_currents
         currents = []
         for i, value in enumerate(law_output.currents_A):
             value = float(value)
@@ -530,17 +602,23 @@ class ControllerCore:
         return tuple(currents)
 
     def _encode(self, currents) -> list[tuple[int, bytes]]:
-        cmd = self.encoder.encode("DAMPER_CMD", {
-            "Current_FL": currents[0], "Current_FR": currents[1],
-            "Current_RL": currents[2], "Current_RR": currents[3]})
-        flags = self.faults
-        status_signals = {name: int(bool(flags & bit)) for bit, name in STATUS_FAULT_SIGNALS}
-        status_signals.update({
-            "State": int(self.state), "ActiveMode": int(self.active_mode),
-            "OverrunCount": self._overrun_count,
-            "CycleLatenessMax": min(LATENESS_MAX_MS, max(0.0, self.cycle_lateness_max_s * 1e3)),
-        })
-        status = self.encoder.encode("SUSP_STATUS", status_signals)
-        self.stats.frames_out[DAMPER_CMD] += 1
-        self.stats.frames_out[SUSP_STATUS] += 1
+        encoder = self.encoder
+        if self._command_order is None:
+            command = currents
+        else:
+            command = [currents[i] for i in self._command_order]
+        cmd = (DAMPER_CMD, encoder.encode_values(DAMPER_CMD, command))
+        flags = int(self.faults)
+        values = self._status_values
+        for bit, index in self._status_fault_slots:
+            values[index] = 1 if flags & bit else 0
+        values[self._status_state] = int(self.state)
+        values[self._status_mode] = int(self.active_mode)
+        values[self._status_overruns] = self._overrun_count
+        values[self._status_lateness] = min(LATENESS_MAX_MS,
+                                            max(0.0, self.cycle_lateness_max_s * 1e3))
+        status = (SUSP_STATUS, encoder.encode_values(SUSP_STATUS, values))
+        frames_out = self.stats.frames_out
+        frames_out[DAMPER_CMD] += 1
+        frames_out[SUSP_STATUS] += 1
         return [cmd, status]

@@ -69,7 +69,10 @@ class FrameTrigger:
 
     def feed(self, frame_id: int, data: bytes, timestamp: float, is_extended: bool = False,
              is_error_frame: bool = False, is_remote: bool = False) -> list[CycleResult]:
-        out = self.advance_to(timestamp)
+        if self._next_k is not None and self._next_k * self.period_s > timestamp:
+            out = []     # the common case: no cycle due before this frame
+        else:
+            out = self.advance_to(timestamp)
         self.core.on_frame(frame_id, data, timestamp, is_extended=is_extended,
                            is_error_frame=is_error_frame, is_remote=is_remote)
         return out

@@ -28,7 +28,8 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from firmware_py.codec import (IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ, COUNTER_MODULO,
-                               E2EReceiver, E2EStatus, load_database, received_frame_ids)
+                               E2EReceiver, E2EStatus, load_database, message_codecs,
+                               received_frame_ids)
 
 STRUT_SIGNALS = ("StrutDefl_FL", "StrutDefl_FR", "StrutDefl_RL", "StrutDefl_RR")
 ACCEL_SIGNALS = ("AccelX", "AccelY", "AccelZ")
@@ -44,6 +45,14 @@ class PlausibilityFault(enum.Enum):
     RANGE = "range"
     RATE = "rate"
     STUCK = "stuck"
+
+
+_SATURATION, _RANGE, _RATE, _STUCK = (PlausibilityFault.SATURATION, PlausibilityFault.RANGE,
+                                      PlausibilityFault.RATE, PlausibilityFault.STUCK)
+
+
+_OK = E2EStatus.OK
+_INITIAL = E2EStatus.INITIAL
 
 
 class DebouncedValidity:
@@ -69,7 +78,9 @@ class DebouncedValidity:
         return self.ok_now and (t_s - self.last_fault_t) >= self.debounce_s - DEADLINE_TOLERANCE_S
 
 
-@dataclass(slots=True)
+# Monitors are compared by identity (``eq=False``): two signals with equal state are still two
+# signals, and a field-by-field __eq__ would cost microseconds on the hot path.
+@dataclass(slots=True, eq=False)
 class SignalMonitor:
     """Plausibility state of one received signal."""
     name: str
@@ -90,9 +101,13 @@ class SignalMonitor:
     same_count: int = 0
     run_reference: list = field(default_factory=list)   # all raws when the current run began
     others_moved: bool = False
+    field_index: int = 0       # position in the frame's decoded raw tuple (DBC signal order)
+    saturation_low: int = 0    # raw <= this, or >= saturation_high: saturated (margin included)
+    saturation_high: int = 0
+    changed: bool = False      # the latest sample differs from the one before
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, eq=False)
 class FrameMonitor:
     """Deadline and E2E window of one received frame ID."""
     frame_id: int
@@ -144,29 +159,41 @@ class Supervisor:
         self.signals: dict[str, SignalMonitor] = {}
         self._by_frame: dict[int, list[SignalMonitor]] = {}
         self._messages = {}
+        # Decoding with the codecs generated from the DBC (codec.MessageCodec): raw integers.
+        self.codecs = message_codecs(self.db)
         for frame_id in ESSENTIAL_FRAMES:
             msg = self.db.get_message_by_frame_id(frame_id)
             self._messages[frame_id] = msg
             monitors = []
-            for sig in msg.signals:
+            for field_index, sig in enumerate(msg.signals):
                 if sig.name not in limits:
                     continue
                 limit, rate_max = limits[sig.name]
+                raw_min = round((sig.minimum - sig.offset) / sig.scale)
+                raw_max = round((sig.maximum - sig.offset) / sig.scale)
                 monitor = SignalMonitor(
                     name=sig.name, frame_id=frame_id, index=len(self.signals),
                     scale=float(sig.scale), offset=float(sig.offset),
-                    raw_min=round((sig.minimum - sig.offset) / sig.scale),
-                    raw_max=round((sig.maximum - sig.offset) / sig.scale),
+                    raw_min=raw_min, raw_max=raw_max,
                     limit=limit, rate_max=rate_max,
                     stuck_checked=sig.name in sup.stuck_signals,
-                    validity=DebouncedValidity(sup.recovery_debounce_s))
+                    validity=DebouncedValidity(sup.recovery_debounce_s),
+                    field_index=field_index,
+                    saturation_low=raw_min + sup.saturation_margin_lsb,
+                    saturation_high=raw_max - sup.saturation_margin_lsb)
                 self.signals[sig.name] = monitor
                 monitors.append(monitor)
             self._by_frame[frame_id] = monitors
+        self._stuck_checked = [m for m in self.signals.values() if m.stuck_checked]
         self.raw: list[int | None] = [None] * len(self.signals)
         self.mode_msg = self.db.get_message_by_frame_id(SUSP_MODE_REQ)
+        self._mode_codec = self.codecs[SUSP_MODE_REQ]
+        self._mode_field = self._mode_codec.signal_names.index("ModeReq")
         self.mode_req_raw: int | None = None
         self.plausibility_counts: dict[tuple[str, str], int] = {}
+        self._e2e_errors_max = sup.e2e_errors_max
+        self._stuck_cycles = sup.stuck_cycles
+        self._stuck_motion_min = sup.stuck_motion_min
 
     # ----------------------------------------------------------------------------------------
     # reception
@@ -175,7 +202,7 @@ class Supervisor:
         """A standard data frame with an ID SUSP receives; returns the E2E verdict."""
         frame = self.frames[frame_id]
         status = self.e2e.check(frame_id, data)
-        accepted = status.accepted
+        accepted = status is _OK or status is _INITIAL
         self._e2e_window(frame, not accepted, timestamp)
         if not accepted:
             frame.rejected += 1
@@ -188,17 +215,17 @@ class Supervisor:
             frame.lost = False
             frame.deadline.clear()
         if frame_id == SUSP_MODE_REQ:
-            self.mode_req_raw = self.mode_msg.decode(data, scaling=False, decode_choices=False)["ModeReq"]
+            self.mode_req_raw = self._mode_codec.decode_raw(data)[self._mode_field]
             return status
         # Sender time between this sample and the previous one of the same frame; None after a
         # (re)start, where no rate can be formed.
         dt = None
-        if previous_counter is not None and status is E2EStatus.OK:
+        if previous_counter is not None and status is _OK:
             gap = (frame.last_counter - previous_counter) % COUNTER_MODULO
             if gap:
                 dt = gap * frame.cycle_s
-        values = self._messages[frame_id].decode(data, scaling=False, decode_choices=False)
-        self._check_samples(self._by_frame[frame_id], values, dt, timestamp)
+        raws = self.codecs[frame_id].decode_raw(data)
+        self._check_samples(frame_id, self._by_frame[frame_id], raws, dt, timestamp)
         return status
 
     def _e2e_window(self, frame: FrameMonitor, error: bool, t_s: float) -> None:
@@ -208,63 +235,72 @@ class Supervisor:
         window.append(error)
         if error:
             frame.window_errors += 1
-        if frame.window_errors > self.config.e2e_errors_max:
+        if frame.window_errors > self._e2e_errors_max:
             frame.e2e.fault(t_s)
         else:
             frame.e2e.clear()
 
-    def _check_samples(self, monitors: list[SignalMonitor], values: dict, dt: float | None,
-                       t_s: float) -> None:
-        sup = self.config
-        raws = self.raw
-        margin = sup.saturation_margin_lsb
-        changed = []
+    def _check_samples(self, frame_id: int, monitors: list[SignalMonitor], raws: tuple,
+                       dt: float | None, t_s: float) -> None:
+        all_raws = self.raw
+        any_changed = False
         for m in monitors:
-            raw = int(values[m.name])
+            raw = raws[m.field_index]
             physical = raw * m.scale + m.offset
             previous_raw, previous_physical = m.raw, m.physical
-            m.raw, m.physical = raw, physical
-            raws[m.index] = raw
+            m.raw = raw
+            m.physical = physical
+            all_raws[m.index] = raw
             if raw == previous_raw:
                 m.same_count += 1
+                m.changed = False
             else:
                 m.same_count = 1
-                changed.append(m)
-            fault = None
-            if raw <= m.raw_min + margin or raw >= m.raw_max - margin:
-                fault = PlausibilityFault.SATURATION
-            elif abs(physical) > m.limit:
-                fault = PlausibilityFault.RANGE
+                m.changed = any_changed = True
+            if raw <= m.saturation_low or raw >= m.saturation_high:
+                m.fault = _SATURATION
+            elif physical > m.limit or -physical > m.limit:
+                m.fault = _RANGE
             elif (dt is not None and previous_raw is not None
                   and abs(physical - previous_physical) > m.rate_max * dt):
-                fault = PlausibilityFault.RATE
-            m.fault = fault
-        # A new run snapshots everybody; a signal whose run goes on checks whether the others of
-        # this frame (the only raws that changed now) moved far enough from its snapshot.
-        for m in changed:
-            m.run_reference = list(raws)
-            m.others_moved = False
-        for s in self.signals.values():
-            if not s.stuck_checked or s.others_moved or s.raw is None or s in changed:
+                m.fault = _RATE
+            else:
+                m.fault = None
+        # A new run snapshots everybody (one snapshot shared by this frame's new runs: it is
+        # only read); a signal whose run goes on checks whether the others of this frame (the
+        # only raws that changed now) moved far enough from its snapshot.
+        if any_changed:
+            snapshot = list(all_raws)
+            for m in monitors:
+                if m.changed:
+                    m.run_reference = snapshot
+                    m.others_moved = False
+        motion_min = self._stuck_motion_min
+        for s in self._stuck_checked:
+            if s.others_moved or s.raw is None or (s.changed and s.frame_id == frame_id):
                 continue
             ref = s.run_reference
             for m in monitors:
-                if m is s or ref[m.index] is None:
+                if m is s:
                     continue
-                if abs(m.raw - ref[m.index]) >= sup.stuck_motion_min:
+                before = ref[m.index]
+                if before is not None and abs(m.raw - before) >= motion_min:
                     s.others_moved = True
                     break
+        stuck_cycles = self._stuck_cycles
         for m in monitors:
-            if (m.fault is None and m.stuck_checked and m.others_moved
-                    and m.same_count >= sup.stuck_cycles):
-                m.fault = PlausibilityFault.STUCK
-            if m.fault is None:
-                m.validity.clear()
+            fault = m.fault
+            if (fault is None and m.stuck_checked and m.others_moved
+                    and m.same_count >= stuck_cycles):
+                fault = m.fault = _STUCK
+            if fault is None:
+                m.validity.ok_now = True
                 m.last_plausible = m.physical
             else:
                 m.validity.fault(t_s)
-                key = (m.name, m.fault.value)
-                self.plausibility_counts[key] = self.plausibility_counts.get(key, 0) + 1
+                key = (m.name, fault.value)
+                counts = self.plausibility_counts
+                counts[key] = counts.get(key, 0) + 1
 
     # ----------------------------------------------------------------------------------------
     # per cycle
@@ -295,7 +331,10 @@ class Supervisor:
         return frame.available and frame.deadline.valid(t_s) and frame.e2e.valid(t_s)
 
     def e2e_error_present(self) -> bool:
-        return any(f.window_errors for f in self.frames.values())
+        for frame in self.frames.values():
+            if frame.window_errors:
+                return True
+        return False
 
     def e2e_persisting(self, frame_id: int, t_s: float) -> bool:
         return not self.frames[frame_id].e2e.valid(t_s)
@@ -306,6 +345,12 @@ class Supervisor:
 
     def implausible_now(self) -> list[SignalMonitor]:
         return [m for m in self.signals.values() if m.fault is not None]
+
+    def any_implausible(self) -> bool:
+        for m in self.signals.values():
+            if m.fault is not None:
+                return True
+        return False
 
     def mode_request(self) -> int | None:
         """The latest accepted ModeReq raw value while SUSP_MODE_REQ is not lost, else None."""

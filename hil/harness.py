@@ -21,8 +21,8 @@ Buses:
   DBC-encoded frame. Deterministic: the same seed gives bit-identical metrics.json and can.log.
 - ``udp_multicast`` / ``socketcan``: plant and controller as separate processes
   (``python -m plant_sim run ... --lockstep`` and ``python -m firmware_py run --trigger frame``,
-  or ``--trigger clock`` with ``--realtime``), this process only listens and logs. See
-  ``_run_separate_processes``.
+  or ``--trigger clock`` with ``--realtime``), this process only listens and logs (see
+  ``hil.processes``).
 
 Passive controllers (``passive``, ``passive-ride``, ``passive-handling``) run the plant's passive
 damper and no controller: the plant's sensor frames are still on the bus (and in the log).

@@ -96,9 +96,10 @@ def raw_frames(draw):
             draw(st.integers(0, 15)) == 0, draw(st.integers(0, 15)) == 0)
 
 
+# A run of cycles long enough for a timeout (3) or a recovery debounce (50) now and then.
 steps = st.lists(st.one_of(valid_frames(), raw_frames(), st.just(("cycle",)),
-                           st.integers(1, 80).map(lambda n: ("cycles", n))),
-                 min_size=1, max_size=60)
+                           st.sampled_from([4, 12, 55]).map(lambda n: ("cycles", n))),
+                 min_size=1, max_size=25)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -47,8 +47,8 @@ def test_iso_weighting_gain_matches_table3(name, column, fs_hz):
     digital = iso2631.digital_response(name, fs_hz, f)
     assert np.max(np.abs(_db(analog / table))) < TOLERANCE_DB
     assert np.max(np.abs(_db(digital / table))) < TOLERANCE_DB
-    # The table is printed to three digits: our analog realisation reproduces it to that.
-    assert np.max(np.abs(analog / table - 1.0)) < 0.006
+    # The table is printed to three digits (and Q1 = 0.71 is rounded): we reproduce it within 1 %.
+    assert np.max(np.abs(analog / table - 1.0)) < 0.01
 
 
 def test_wk_has_the_upward_step_and_wd_falls_off():

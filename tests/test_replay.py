@@ -394,3 +394,70 @@ def test_json_summary_counts_frames_per_id(tmp_path, small_log, capsys):
     assert [t["to"] for t in info["transitions"]][:3] == ["ACTIVE", "SAFE", "ACTIVE"]
     assert info["performance"]["frames_per_s"] > 0
     assert set(info["state_share"]) == {"INIT", "ACTIVE", "DEGRADED", "SAFE"}
+
+
+# ------------------------------------------------------------------------------------------
+# candump fast path: exactly python-can's CanutilsLogReader
+# ------------------------------------------------------------------------------------------
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_HEX = "0123456789abcdefABCDEF"
+
+
+def _python_can(line: str):
+    """python-can's reader on one line: its Message, None (line skipped) or its exception."""
+    import io  # noqa: PLC0415
+
+    try:
+        return next(iter(can.CanutilsLogReader(io.StringIO(line))), None)
+    except Exception as exc:  # noqa: BLE001
+        return exc
+
+
+def _same_message(a: can.Message, b: can.Message) -> bool:
+    names = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
+             "is_fd", "is_rx", "bitrate_switch", "error_state_indicator", "dlc", "channel")
+    return (all(getattr(a, n) == getattr(b, n) and type(getattr(a, n)) is type(getattr(b, n))
+                for n in names) and bytes(a.data) == bytes(b.data) and type(a.data) is type(b.data))
+
+
+_canonical_lines = st.builds(
+    lambda sec, usec, channel, ident, data, direction, eol:
+        f"({sec}.{usec:06d}) {channel} {ident}#{data}{direction}{eol}",
+    st.integers(0, 2**33), st.integers(0, 999_999),
+    st.sampled_from(["vcan0", "can1", "0", "12", "any_bus-1.x"]),
+    st.one_of(st.text(_HEX, min_size=3, max_size=3), st.text(_HEX, min_size=8, max_size=8),
+              st.sampled_from(["20000080", "2000007F", "A0000080", "1FFFFFFF"])),
+    st.integers(0, 8).flatmap(lambda n: st.text(_HEX, min_size=2 * n, max_size=2 * n)),
+    st.sampled_from(["", " R", " T", " r", " t"]), st.sampled_from(["\n", "\r\n", ""]))
+# everything else a line may contain: what python-can accepts or refuses must not change
+_odd_lines = st.one_of(
+    st.text(st.sampled_from(list(_HEX + "()#.Rr Tt\t\x1c\xa0x-+e_") + ["vcan0"]), max_size=40),
+    _canonical_lines.map(lambda s: s.replace(" ", "  ", 1)),
+    _canonical_lines.map(lambda s: " " + s),
+    _canonical_lines.map(lambda s: s.replace("#", "##1", 1)),
+    _canonical_lines.map(lambda s: s.replace("#", "#R", 1)),
+    _canonical_lines.map(lambda s: s.rstrip("\r\n") + "0\n"),
+    _canonical_lines.map(lambda s: s.replace(")", "e3)", 1)))
+
+
+@settings(max_examples=400, deadline=None)
+@given(line=st.one_of(_canonical_lines, _odd_lines))
+def test_candump_reader_equals_python_can_line_by_line(tmp_path_factory, line):
+    path = tmp_path_factory.mktemp("candump") / "one.log"
+    path.write_bytes(line.encode("utf-8"))
+    expected = _python_can(line)
+    report = rp.ReadReport()
+    got = list(rp.read_log(path, report))
+    if isinstance(expected, Exception):
+        assert got == [] and report.malformed_count == 1 and report.malformed[0].position == "line 1"
+    elif expected is None:
+        assert got == [] and report.malformed_count == 0
+    else:
+        assert report.malformed_count == 0 and len(got) == 1 and _same_message(got[0], expected)
+        # and the replay's records carry the same frame
+        (record,) = list(rp._records(path, rp.ReadReport()))  # noqa: SLF001
+        assert record == (expected.timestamp, expected.arbitration_id, bytes(expected.data) if
+                          record[2].__class__ is bytes else expected.data, expected.is_extended_id,
+                          expected.is_error_frame, expected.is_remote_frame)

@@ -317,6 +317,7 @@ BURST_ID = 0x123
 PERIODIC_ID = 0x321
 PROBE_ID = 0x7FF
 PERIOD_S = 0.02
+PERIODIC_SAMPLES = 20
 RCVBUF_BYTES = 4 * 1024 * 1024
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 COMPLETED = 42
@@ -331,6 +332,9 @@ def open_bus():
 
 def send_burst():
     with can.Bus(interface="socketcan", channel=CHANNEL) as bus:
+        # Start-up under emulation can take tens of seconds: say when the bus is open.
+        sys.stdout.write("ready\n")
+        sys.stdout.flush()
         for sequence in range(FRAMES):
             bus.send(can.Message(arbitration_id=BURST_ID, is_extended_id=False,
                                  data=sequence.to_bytes(4, "little")), timeout=5.0)
@@ -340,7 +344,7 @@ def start_candump(log_path):
     if shutil.which("candump") is None:
         return None, None
     log = open(log_path, "w")
-    process = subprocess.Popen(["candump", "-L", CHANNEL], stdout=log)
+    process = subprocess.Popen(["candump", "-r", str(RCVBUF_BYTES), "-L", CHANNEL], stdout=log)
     return process, log
 
 
@@ -365,8 +369,9 @@ def main(out_path):
     if candump is not None:
         results["candump_listening"] = wait_until_candump_listens(receiver, candump_log)
 
+    sender = subprocess.Popen([sys.executable, __file__, "send"], stdout=subprocess.PIPE, text=True)
+    results["sender_ready"] = sender.stdout.readline().strip() == "ready"
     started = time.monotonic()
-    sender = subprocess.Popen([sys.executable, __file__, "send"])
     sequences = []
     while len(sequences) < FRAMES:
         message = receiver.recv(timeout=30.0)
@@ -379,15 +384,17 @@ def main(out_path):
     results["burst_in_order"] = sequences == list(range(FRAMES))
     results["burst_received"] = len(sequences)
 
+    while receiver.recv(timeout=0.0) is not None:  # leftovers if the burst check failed
+        pass
     periodic_bus = can.Bus(interface="socketcan", channel=CHANNEL)
     task = periodic_bus.send_periodic(
         can.Message(arbitration_id=PERIODIC_ID, is_extended_id=False, data=b"\xaa\x55"), period=PERIOD_S
     )
     results["periodic_task_type"] = f"{type(task).__module__}.{type(task).__qualname__}"
     stamps, payloads = [], set()
-    window_end = time.monotonic() + 1.0
-    while time.monotonic() < window_end:
-        message = receiver.recv(timeout=0.5)
+    give_up = time.monotonic() + 60.0
+    while len(stamps) < PERIODIC_SAMPLES and time.monotonic() < give_up:
+        message = receiver.recv(timeout=1.0)
         if message is not None and message.arbitration_id == PERIODIC_ID:
             stamps.append(message.timestamp)
             payloads.add(bytes(message.data))
@@ -453,10 +460,10 @@ def test_socketcan_stack_in_vm():
         results = json.loads(results_file.read_text())
         assert results["in_vm_flag"] == "1"
         assert results["rcvbuf"] >= 4 * 1024 * 1024
-        assert results["sender_returncode"] == 0
+        assert results["sender_ready"] and results["sender_returncode"] == 0, results
         assert results["burst_received"] == 1000 and results["burst_in_order"], results
         assert results["periodic_task_type"].startswith("can.interfaces.socketcan"), results
-        assert results["periodic_count"] >= 5, results
+        assert results["periodic_count"] == 20, results
         assert results["periodic_payloads"] == ["aa55"]
         # The kernel timer may fire late under emulation, never early.
         assert results["periodic_median_interval_s"] >= 0.5 * 0.02, results
