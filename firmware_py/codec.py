@@ -103,6 +103,19 @@ class _SignalLayout:
         if not (0 <= self.shift and self.shift + self.length <= 8 * length_bytes):
             raise ValueError(f"signal {signal.name} does not fit its message")
 
+    def range_fits_field(self) -> bool:
+        """True when every value the range check lets through has a raw value inside the bit
+        field (then the field check is provably redundant and is not generated): the raw value
+        is monotonic in the value, so the limits' raw values bound it; value-table entries must
+        fit too."""
+        if self.lower is None or self.upper is None:
+            return False
+        raws = (self.plain.numeric_scaled_to_raw(self.lower),
+                self.plain.numeric_scaled_to_raw(self.upper))
+        if not all(self.field_min <= r <= self.field_max for r in raws):
+            return False
+        return all(self.field_min <= c <= self.field_max for c in self.choices)
+
 
 def _generated_supported(message) -> str | None:
     """None when the generated code covers the message, else why cantools must do it."""
@@ -220,6 +233,10 @@ class MessageCodec:
                 checks.append(f"v{i} < {lay.lower!r}")
             if lay.upper is not None:
                 checks.append(f"v{i} > {lay.upper!r}")
+            if len(checks) == 2:
+                # the raw value is computed first (NaN and inf raise there, as in cantools), so
+                # the chained comparison is the same test as the two above
+                checks = [f"not {lay.lower!r} <= v{i} <= {lay.upper!r}"]
             if checks:
                 condition = " or ".join(checks)
                 if lay.choices:
@@ -228,9 +245,10 @@ class MessageCodec:
                 body += [f"if {condition}:",
                          f"    raise EncodeError(f'Expected signal \"{lay.name}\" value within "
                          f"[{lay.minimum}, {lay.maximum}] in message \"{self.name}\", but got {{v{i}}}.')"]
-            body += [f"if not {lay.field_min} <= r{i} <= {lay.field_max}:",
-                     f"    raise EncodeError(f'Signal \"{lay.name}\" raw value {{r{i}}} does not fit "
-                     f"{lay.length} bits in message \"{self.name}\"')"]
+            if not lay.range_fits_field():
+                body += [f"if not {lay.field_min} <= r{i} <= {lay.field_max}:",
+                         f"    raise EncodeError(f'Signal \"{lay.name}\" raw value {{r{i}}} does not "
+                         f"fit {lay.length} bits in message \"{self.name}\"')"]
         counter_layout = next((lay for lay in layouts if lay.name == COUNTER_SIGNAL), None)
         if counter_layout is not None:
             low = max(counter_layout.field_min, 0 if counter_layout.minimum is None

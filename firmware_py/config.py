@@ -72,6 +72,8 @@ class SuspensionConfig:
     end_stop_progression_per_m: float = spec(0.0, 1e4, doc="stop force = k x (1 + p x)")
     anti_roll_bar_rate_front_N_per_m: float = spec(0.0, 1e7, doc="wheel-side rate for opposite travel, F = k (w_l - w_r)")
     anti_roll_bar_rate_rear_N_per_m: float = spec(0.0, 1e7)
+    tire_contact_length_m: float = spec(0.0, 1.5, doc="tire footprint length for road enveloping "
+                                        "(moving average of the road over it); 0 = point contact")
 
 
 @dataclass(frozen=True)
@@ -99,6 +101,11 @@ class ControllerConfig:
     strut_velocity_filter_hz: float = spec(1.0, 50.0, doc="low-pass on the strut derivative")
     attitude_corner_hz: float = spec(0.001, 10.0, doc="strut attitude below, integrated gyro above")
     degraded_warp_weight: float = spec(0.0, 100.0, doc="warp row weight of the 3-corner least squares")
+    groundhook_zeta: float = spec(0.0, 5.0, doc="ground-hook term added to the skyhook corner forces, "
+                                  "fraction of the wheel-hop critical damping; 0 = pure skyhook")
+    coefficient_filter_hz: float = spec(0.0, 40.0, doc="first-order low-pass on the coefficient demand; 0 = off")
+    degressive_knee_m_per_s: float = spec(0.0, 5.0, doc="above this |v_rel| the commanded force grows with "
+                                          "c_min only (degressive range); 0 = the full linear range")
 
 
 @dataclass(frozen=True)
@@ -378,11 +385,12 @@ def _check_geometry_matches_vehicle(cfg: Config) -> None:
     if cfg.geometry is None:
         return
     v = cfg.vehicle
-    for axle_name, x_expected in (("front", v.cg_to_front_axle_m), ("rear", -v.cg_to_rear_axle_m)):
+    for axle_name, x_expected, source in (("front", v.cg_to_front_axle_m, "vehicle.cg_to_front_axle_m"),
+                                          ("rear", -v.cg_to_rear_axle_m, "-vehicle.cg_to_rear_axle_m")):
         tc = getattr(cfg.geometry, axle_name).TC
         if abs(tc[0] - x_expected) > _GEOMETRY_VEHICLE_TOLERANCE_M:
             raise ConfigError(f"geometry.{axle_name}.TC", list(tc),
-                              f"TC x must equal the axle position {x_expected} m from [vehicle]")
+                              f"TC x must equal {source} = {x_expected} m")
         if abs(tc[2] + v.cg_height_m) > _GEOMETRY_VEHICLE_TOLERANCE_M:
             raise ConfigError(f"geometry.{axle_name}.TC", list(tc),
                               f"TC z must equal -vehicle.cg_height_m = {-v.cg_height_m} m")

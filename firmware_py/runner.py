@@ -1,7 +1,7 @@
 """``python -m firmware_py run``: the controller on a CAN bus at 100 Hz.
 
     python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
-        [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|frame] [--duration S]
+        [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|frame|lockstep] [--duration S]
         [--log FILE] [--listen-only] [--scenario demo]
 
 - ``--trigger clock`` (default): real-time rate keeper; frames are stamped with the monotonic
@@ -9,37 +9,47 @@
 - ``--trigger frame``: cycles follow the frames' own (bus) timestamps, as in a lockstep
   simulation; while the bus is silent the grid is advanced to the wall clock minus one period,
   so timeouts are still detected.
+- ``--trigger lockstep``: the slave of a lockstep plant in another process
+  (``python -m plant_sim run --lockstep``): one cycle per sensor set, frames and cycles at
+  simulation times counted from the sets (``firmware_py.lockstep``); ``--duration`` is then
+  simulation time.
 - ``--listen-only`` (shadow mode): everything is received and computed, nothing is sent; the
-  would-be commands go to the log (DEBUG every cycle, INFO once per second).
+  would-be frames go to the shadow log ``<log>.shadow<ext>`` next to ``--log`` (same format,
+  ``canlog.shadow_log_path``), and a summary to the log once per second (each frame at DEBUG).
 - ``--log FILE``: every received frame (through a ``can.Notifier`` listener, so the reader never
   waits for the disk) and every sent frame (written explicitly: buses do not echo own frames),
-  in the format ``can.Logger`` picks from the extension (.log candump, .asc, .blf, ...).
-  ``logging.rotate_max_bytes`` > 0 rotates it (``rotate_count`` files kept, gzip if
-  ``compress_rotated``).
+  in the format ``can.Logger`` picks from the extension (.log candump, .asc, .blf, ...), through
+  ``canlog.open_can_log`` (rotation by ``logging.rotate_max_bytes``, ``rotate_count`` files
+  kept, gzip if ``compress_rotated``; a log left by a previous run is moved aside). The start-up
+  report (versions, hashes, bus, real-time settings obtained) is logged and written next to it as
+  ``<log>.meta.json``.
+- systemd: ``READY=1`` once the loop starts, ``WATCHDOG=1`` only while cycles complete in time
+  (``sdnotify.LoopWatchdog``), ``STOPPING=1`` at the end; no-ops outside systemd.
+- The bus state python-can reports (``bus.state``, where the backend knows it) is polled every
+  ``BUS_STATE_POLL_S``; ERROR (error passive beyond recovery / bus-off) is a bus error for the
+  core (SAFE, held for the recovery debounce after the last poll that saw it).
 - ``--scenario demo``: a second bus on the same channel plays plausible sensor frames at their
   cycle times, with a 150 ms sensor dropout at 0.6 s so the controller visibly goes SAFE and
   recovers after the debounce.
-- SIGINT/SIGTERM: the fail-safe command is sent once more, the log flushed, the bus closed, exit 0.
+- SIGINT/SIGTERM (systemd's KillSignal): the fail-safe command is sent once more, the logs
+  flushed, the bus closed, exit 0.
 - A broken configuration or an unusable bus: one error line, non-zero exit.
 """
 from __future__ import annotations
 
 import argparse
-import gzip
 import logging
 import math
-import os
 import queue
-import shutil
 import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 import can
 import numpy as np
 
+from firmware_py import canlog, sdnotify, startup
 from firmware_py.bus import (BusOpenError, drop_delta, open_bus, read_drop_counters,
                              resolve_bus_spec, set_receive_buffer)
 from firmware_py.codec import FrameEncoder, load_database
@@ -52,6 +62,10 @@ log = logging.getLogger("firmware_py.runner")
 
 EXIT_BUS_ERROR = 3
 SCENARIOS = ("demo",)
+# How often the runner asks python-can for the bus state: a driver call on some backends, and a
+# bus-off lasts far longer than this; the core's recovery debounce (0.5 s) outlasts the interval,
+# so a persisting ERROR state keeps the controller SAFE without a gap.
+BUS_STATE_POLL_S = 0.2
 
 
 # ------------------------------------------------------------------------------------------------
@@ -79,56 +93,8 @@ def setup_logging(verbose: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------------
-# frame log
+# receiving
 # ------------------------------------------------------------------------------------------------
-def _gzip_rotator(source: str, dest: str) -> None:
-    with open(source, "rb") as src, gzip.open(dest + ".gz", "wb") as dst:
-        shutil.copyfileobj(src, dst)
-    os.remove(source)
-
-
-class FrameLog(can.Listener):
-    """Thread-safe frame log: the Notifier thread writes received frames, the cycle sent ones."""
-
-    def __init__(self, path: str, logging_cfg):
-        self.path = Path(path)
-        self._lock = threading.Lock()
-        self._stopped = False
-        try:
-            if logging_cfg.rotate_max_bytes > 0:
-                writer = can.SizedRotatingLogger(str(self.path), max_bytes=logging_cfg.rotate_max_bytes)
-                if logging_cfg.compress_rotated:
-                    writer.rotator = _gzip_rotator
-                self._keep = logging_cfg.rotate_count
-            else:
-                writer = can.Logger(str(self.path))
-                self._keep = None
-        except (OSError, ValueError) as exc:
-            raise BusOpenError(f"cannot write frame log {path}: {exc}") from None
-        self._writer = writer
-
-    def on_message_received(self, msg: can.Message) -> None:
-        with self._lock:
-            if self._stopped:
-                return
-            rollovers = getattr(self._writer, "rollover_count", None)
-            self._writer.on_message_received(msg)
-            if self._keep is not None and getattr(self._writer, "rollover_count", None) != rollovers:
-                self._prune()
-
-    def _prune(self) -> None:
-        stem = self.path.stem.split(".")[0]
-        rotated = sorted(p for p in self.path.parent.glob(f"{stem}_*") if p != self.path)
-        for old in rotated[:-self._keep]:
-            old.unlink(missing_ok=True)
-
-    def stop(self) -> None:
-        with self._lock:
-            if not self._stopped:
-                self._stopped = True
-                self._writer.stop()
-
-
 class ReceiveQueue(can.Listener):
     """Hands received frames to the control loop, stamped in the receiving thread."""
 
@@ -224,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel")
     p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra"),
                    help="mode until a SUSP_MODE_REQ arrives (default: controller.default_mode)")
-    p.add_argument("--trigger", choices=("clock", "frame"), default="clock")
+    p.add_argument("--trigger", choices=("clock", "frame", "lockstep"), default="clock")
     p.add_argument("--duration", type=float, help="stop after S seconds (default: run until a signal)")
     p.add_argument("--log", help="frame log; format by extension (.log candump, .asc, .blf)")
     p.add_argument("--listen-only", action="store_true", help="shadow mode: compute, never send")
@@ -243,8 +209,14 @@ class Runner:
         self.sent_ok = {}
         self.send_failures = 0
         self.would_send = 0
-        self.frame_log: FrameLog | None = None
+        self.frame_log: can.Listener | None = None
+        self.shadow_log: can.Listener | None = None
+        self.notifier: sdnotify.SdNotifier | None = None
+        self.watchdog: sdnotify.LoopWatchdog | None = None
         self._last_shadow_report = -math.inf
+        self._next_bus_state_poll = -math.inf
+        self._bus_state_pollable = True
+        self.bus_state_errors = 0
         self.t_origin = 0.0
 
     def request_stop(self, signum, _frame) -> None:
@@ -257,7 +229,10 @@ class Runner:
                               timestamp=now_wall, is_rx=False)
             if self.args.listen_only:
                 self.would_send += 1
-                log.debug("shadow: would send 0x%03X %s", frame_id, data.hex())
+                if self.shadow_log is not None:
+                    self.shadow_log.on_message_received(msg)
+                if log.isEnabledFor(logging.DEBUG):
+                    log.debug("shadow: would send 0x%03X %s", frame_id, data.hex())
                 continue
             try:
                 self.bus.send(msg, timeout=self.config.runtime.period_s)
@@ -277,7 +252,24 @@ class Runner:
                                        "state": self.core.state.name}})
 
     def _now_core(self) -> float:
+        if self.args.trigger == "lockstep":
+            return self.trigger.now_s
         return time.monotonic() if self.args.trigger == "clock" else time.time()
+
+    def poll_bus_state(self, now_mono: float) -> None:
+        """At most every BUS_STATE_POLL_S: python-can's bus state; ERROR is a bus error."""
+        if not self._bus_state_pollable or now_mono < self._next_bus_state_poll:
+            return
+        self._next_bus_state_poll = now_mono + BUS_STATE_POLL_S
+        try:
+            state = self.bus.state
+        except (can.CanError, NotImplementedError, AttributeError, OSError) as exc:
+            self._bus_state_pollable = False
+            log.info("bus state not available from this backend (%s): not polled", exc)
+            return
+        if state == can.BusState.ERROR:
+            self.bus_state_errors += 1
+            self.core.report_bus_error(self._now_core(), "bus state ERROR (bus-off)")
 
     def handle_received(self, stamp, msg) -> list:
         if stamp is None:  # the Notifier's reader failed: the bus is unusable
@@ -307,7 +299,13 @@ class Runner:
             log.info("bus %s open%s", spec.describe(),
                      f", receive buffer {granted} bytes" if granted else "")
             if args.log:
-                self.frame_log = FrameLog(args.log, config.logging)
+                try:
+                    self.frame_log = canlog.open_can_log(args.log, config.logging)
+                    if args.listen_only:
+                        self.shadow_log = canlog.open_can_log(canlog.shadow_log_path(args.log),
+                                                              config.logging)
+                except (OSError, ValueError) as exc:
+                    raise BusOpenError(f"cannot write frame log {args.log}: {exc}") from None
             if args.scenario == "demo":
                 scenario_bus = open_bus(spec)
                 scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
@@ -319,11 +317,26 @@ class Runner:
             for signum in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(signum, self.request_stop)
             apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
+            # after apply_realtime(): the report shows the scheduling actually obtained
+            report = startup.startup_report(
+                config, {"interface": spec.interface, "channel": spec.channel,
+                         "bitrate": config.bus.bitrate, "source": spec.source},
+                startup.current_realtime_info(config.runtime.realtime_priority,
+                                              tuple(config.runtime.cpu_affinity)))
+            startup.log_startup(report, log)
+            if args.log:
+                startup.write_sidecar(report, args.log)
+            self.notifier = sdnotify.SdNotifier()
+            self.watchdog = sdnotify.LoopWatchdog(self.notifier, config.runtime.period_s)
             if scenario is not None:
                 scenario.start()
+            self.notifier.ready(status=f"running on {spec.describe()}"
+                                + (" (shadow)" if args.listen_only else ""))
             t_start_wall = time.time()
             if args.trigger == "clock":
                 self._run_clock(receiver, t_start_wall)
+            elif args.trigger == "lockstep":
+                self._run_lockstep(receiver)
             else:
                 self._run_frame(receiver, t_start_wall)
             t_end = self._now_core()
@@ -331,6 +344,8 @@ class Runner:
             self.send(final, time.time())
             duration = time.time() - t_start_wall
         finally:
+            if self.notifier is not None:
+                self.notifier.stopping()
             if scenario is not None:
                 scenario.stop_event.set()
                 scenario.join(timeout=1.0)
@@ -338,9 +353,13 @@ class Runner:
                 notifier.stop()
             if self.frame_log is not None:
                 self.frame_log.stop()
+            if self.shadow_log is not None:
+                self.shadow_log.stop()
             self.bus.shutdown()
             if scenario_bus is not None:
                 scenario_bus.shutdown()
+            if self.notifier is not None:
+                self.notifier.close()
         drops = drop_delta(drops_before, read_drop_counters(spec.interface, spec.channel))
         print(self.summary(duration, drops, scenario))
         return 0
@@ -366,11 +385,16 @@ class Runner:
         self.t_origin = trigger.t0
         try:
             end = None if self.args.duration is None else trigger.t0 + self.args.duration
+            watchdog = self.watchdog
             while not self.stop_requested:
+                overruns = trigger.overruns
                 t_cycle, frames = trigger.step(idle)
+                watchdog.cycle_completed(overrun=trigger.overruns != overruns)
+                watchdog.poll()
                 if self.stop_requested:
                     break
                 self.send(frames, time.time())
+                self.poll_bus_state(time.monotonic())
                 if end is not None and t_cycle >= end - 1e-9:
                     break
         finally:
@@ -390,7 +414,30 @@ class Runner:
             else:
                 results = self.handle_received(stamp, msg)
             for _, frames in results:
+                self.watchdog.cycle_completed()
                 self.send(frames, time.time())
+            self.watchdog.poll()
+            self.poll_bus_state(time.monotonic())
+
+    def _run_lockstep(self, receiver: ReceiveQueue) -> None:
+        from firmware_py.lockstep import LockstepTrigger  # noqa: PLC0415
+        self.trigger = trigger = LockstepTrigger.from_config(self.core, self.config)
+        q = receiver.queue
+        poll_s = min(self.config.runtime.period_s, trigger.set_timeout_s / 4)
+        while not self.stop_requested:
+            try:
+                stamp, msg = q.get(timeout=poll_s)
+            except queue.Empty:
+                results = trigger.poll()
+            else:
+                results = self.handle_received(stamp, msg)
+            for _, frames in results:
+                self.watchdog.cycle_completed()
+                self.send(frames, time.time())
+            self.watchdog.poll()
+            self.poll_bus_state(time.monotonic())
+            if self.args.duration is not None and trigger.now_s >= self.args.duration - 1e-9:
+                break
 
     def summary(self, duration: float, drops, scenario) -> str:
         core, stats = self.core, self.core.stats
@@ -400,7 +447,8 @@ class Runner:
             msg = db.get_message_by_frame_id(frame_id) if frame_id in {m.frame_id for m in db.messages} else None
             return f"0x{frame_id:03X} {msg.name if msg else '?'}"
 
-        lines = [f"summary: {duration:.2f} s, {stats.cycles} cycles, final state {core.state.name}, "
+        lines = [f"summary: {duration:.2f} s (ended by {self.stop_reason or 'duration'}), "
+                 f"{stats.cycles} cycles, final state {core.state.name}, "
                  f"mode {core.active_mode.name} (requested {core.requested_mode.name})"]
         lines.append("frames in:  " + (", ".join(
             f"{name(i)} {n} (accepted {stats.frames_accepted[i]})" for i, n in sorted(stats.frames_in.items()))
@@ -426,6 +474,8 @@ class Runner:
                      f"bus errors {dict(stats.bus_errors) or 0}, overruns {stats.overruns}, "
                      f"invalid ModeReq {stats.mode_req_invalid}, error frames {stats.error_frames}")
         lines.append(f"timing:     worst start lateness {getattr(self.trigger, 'lateness_max_s', 0.0) * 1e3:.2f} ms")
+        if hasattr(self.trigger, "describe"):
+            lines.append(f"trigger:    {self.trigger.describe()}")
         if drops is not None:
             lines.append(f"kernel drops: {drops}")
         if core.law_unavailable_reason:

@@ -23,6 +23,15 @@ log = logging.getLogger("firmware_py.scheduler")
 
 CycleResult = tuple[float, list[tuple[int, bytes]]]
 
+# Timestamps a FrameTrigger can place on its grid: |t| up to 10^12 s (epoch times are ~1.7e9;
+# beyond ~9e13 s, k * period no longer resolves one period in a double). NaN, inf and absurd
+# values (a corrupt log line, a broken driver clock) are handed to the core but move no cycle.
+GRID_TIME_LIMIT_S = 1e12
+# A frame this far beyond the next due cycle is a clock discontinuity (merged logs, a clock
+# step), not silence to be filled with cycles: the grid restarts after it as after the first
+# frame, and the jump is counted. The inputs' deadlines still see the gap at the next cycle.
+CLOCK_JUMP_S = 60.0
+
 
 def _first_grid_index_after(t_s: float, period_s: float) -> int:
     """Smallest integer k with k * period_s > t_s (computed on the products, not on t / period)."""
@@ -40,7 +49,8 @@ class FrameTrigger:
     The first cycle is the first grid time strictly after the first frame (or after the first
     ``advance_to`` time, whichever comes first). ``feed`` runs every cycle due (T_k <= the
     frame's timestamp) before handing the frame to the core, so a frame stamped exactly at T_k
-    belongs to the next cycle.
+    belongs to the next cycle. Timestamps the grid cannot hold (``GRID_TIME_LIMIT_S``) run no
+    cycle; a jump beyond ``CLOCK_JUMP_S`` restarts the grid (counted, logged).
     """
 
     def __init__(self, core, period_s: float):
@@ -49,6 +59,8 @@ class FrameTrigger:
         self.core = core
         self.period_s = float(period_s)
         self._next_k: int | None = None
+        self.unplaceable_timestamps = 0   # NaN, inf, |t| > GRID_TIME_LIMIT_S
+        self.clock_jumps = 0              # frames more than CLOCK_JUMP_S ahead of the grid
 
     @property
     def next_cycle_time(self) -> float | None:
@@ -56,7 +68,16 @@ class FrameTrigger:
 
     def advance_to(self, t_s: float) -> list[CycleResult]:
         """Runs every cycle with T_k <= t_s; returns [(T_k, frames), ...]."""
+        if not -GRID_TIME_LIMIT_S <= t_s <= GRID_TIME_LIMIT_S:
+            self.unplaceable_timestamps += 1
+            return []
         if self._next_k is None:
+            self._next_k = _first_grid_index_after(t_s, self.period_s)
+            return []
+        if t_s - self._next_k * self.period_s > CLOCK_JUMP_S:
+            self.clock_jumps += 1
+            log.warning("clock jump of %.3f s at t=%.6f: cycle grid restarted",
+                        t_s - self._next_k * self.period_s, t_s)
             self._next_k = _first_grid_index_after(t_s, self.period_s)
             return []
         out = []

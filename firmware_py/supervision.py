@@ -139,6 +139,10 @@ class Supervisor:
         self.db = db or load_database()
         self.e2e = E2EReceiver()
         self.received_ids = received_frame_ids(self.db)
+        # Time of the latest deadline check (the controller's cycle clock); bounds how far in the
+        # future a frame's timestamp may claim to be, so a bogus stamp cannot keep data fresh.
+        self._deadline_t: float | None = None
+        self.bad_timestamps = 0
         self.frames: dict[int, FrameMonitor] = {}
         for frame_id in sorted(self.received_ids):
             msg = self.db.get_message_by_frame_id(frame_id)
@@ -201,6 +205,15 @@ class Supervisor:
     def on_frame(self, frame_id: int, data: bytes, timestamp: float) -> E2EStatus:
         """A standard data frame with an ID SUSP receives; returns the E2E verdict."""
         frame = self.frames[frame_id]
+        if not math.isfinite(timestamp):
+            # A frame without a usable time can neither refresh a deadline nor form a rate.
+            self.bad_timestamps += 1
+            frame.rejected += 1
+            return E2EStatus.WRONG_SEQUENCE
+        if self._deadline_t is not None and timestamp > self._deadline_t + frame.cycle_s:
+            # No genuine frame is stamped later than the cycle after the last deadline check; a
+            # bogus future stamp is taken as the oldest time it could honestly have (safe side).
+            timestamp = self._deadline_t
         status = self.e2e.check(frame_id, data)
         accepted = status is _OK or status is _INITIAL
         self._e2e_window(frame, not accepted, timestamp)
@@ -261,8 +274,9 @@ class Supervisor:
                 m.fault = _SATURATION
             elif physical > m.limit or -physical > m.limit:
                 m.fault = _RANGE
-            elif (dt is not None and previous_raw is not None
-                  and abs(physical - previous_physical) > m.rate_max * dt):
+            elif dt is not None and previous_raw is not None and (
+                    physical - previous_physical > m.rate_max * dt
+                    or previous_physical - physical > m.rate_max * dt):
                 m.fault = _RATE
             else:
                 m.fault = None
@@ -276,17 +290,24 @@ class Supervisor:
                     m.run_reference = snapshot
                     m.others_moved = False
         motion_min = self._stuck_motion_min
+        # Signals whose runs began together share one snapshot (and sit next to each other in
+        # _stuck_checked): which of this frame's signals moved from it is worked out once.
+        reference = movers = None
         for s in self._stuck_checked:
             if s.others_moved or s.raw is None or (s.changed and s.frame_id == frame_id):
                 continue
             ref = s.run_reference
-            for m in monitors:
-                if m is s:
-                    continue
-                before = ref[m.index]
-                if before is not None and abs(m.raw - before) >= motion_min:
-                    s.others_moved = True
-                    break
+            if ref is not reference:
+                reference = ref
+                movers = []
+                for m in monitors:
+                    before = ref[m.index]
+                    if before is not None:
+                        moved = m.raw - before
+                        if moved >= motion_min or -moved >= motion_min:
+                            movers.append(m)
+            if movers and (len(movers) > 1 or movers[0] is not s):
+                s.others_moved = True
         stuck_cycles = self._stuck_cycles
         for m in monitors:
             fault = m.fault
@@ -312,10 +333,12 @@ class Supervisor:
     def update_deadlines(self, t_s: float) -> list[FrameMonitor]:
         """Marks frames lost whose deadline expired by ``t_s``; returns the newly lost ones."""
         newly_lost = []
+        self._deadline_t = t_s
         for frame in self.frames.values():
             if frame.last_accepted_t is None:
                 continue
-            if t_s - frame.last_accepted_t > frame.timeout_s + DEADLINE_TOLERANCE_S:
+            # Written as "not fresh" so that a NaN anywhere counts as expired, never as fresh.
+            if not (t_s - frame.last_accepted_t <= frame.timeout_s + DEADLINE_TOLERANCE_S):
                 frame.deadline.fault(t_s)
                 if not frame.lost:
                     frame.lost = True

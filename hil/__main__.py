@@ -42,6 +42,9 @@ def _run_parser(sub) -> None:
                    help="separate processes only: controller on its clock trigger at 100 Hz "
                         "wall time, plant in real time (default: lockstep on frames)")
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@T[+DURATION]",
+                   help="inject a fault between plant and controller (repeatable; virtual bus); "
+                        "an unknown KIND lists the known ones")
     p.add_argument("--config", default=None, help="TOML merged over the defaults")
     p.add_argument("--out", required=True, type=Path)
 
@@ -106,9 +109,18 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.verb == "run":
         from hil.harness import run_closed_loop  # noqa: PLC0415
+        tap = None
+        if args.fault:
+            from hil.faults import FaultInjector, FaultSpecError  # noqa: PLC0415
+            try:
+                tap = FaultInjector(args.fault, seed=args.seed)
+            except FaultSpecError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
         metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
                                   args.seed, bus=args.bus, channel=args.channel,
-                                  realtime=args.realtime, settle_s=args.settle, out_dir=args.out)
+                                  realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
+                                  tap=tap)
         print(json.dumps(_headline(metrics), indent=1))
         print(f"wrote {args.out}/metrics.json, can.log, report.png")
         return 0

@@ -220,7 +220,7 @@ def targets_markdown(targets: list[dict]) -> str:
     lines = ["| target | value | limit | result |", "|---|---|---|---|"]
     for t in targets:
         verdict = "n/a" if t["pass"] is None else ("PASS" if t["pass"] else "FAIL")
-        lines.append(f"| {t['description']} | {_fmt(t['value'], 3)} | {t['limit']} | {verdict} |")
+        lines.append(f"| {t['description']} | {_fmt(t['value'], 4)} | {t['limit']} | {verdict} |")
     return "\n".join(lines)
 
 

@@ -20,9 +20,10 @@ Buses:
   Nothing is called directly across the two sides: every value travels as an E2E-protected,
   DBC-encoded frame. Deterministic: the same seed gives bit-identical metrics.json and can.log.
 - ``udp_multicast`` / ``socketcan``: plant and controller as separate processes
-  (``python -m plant_sim run ... --lockstep`` and ``python -m firmware_py run --trigger frame``,
-  or ``--trigger clock`` with ``--realtime``), this process only listens and logs (see
-  ``hil.processes``).
+  (``python -m plant_sim run ... --lockstep`` and ``python -m firmware_py run --trigger
+  lockstep``, or ``--trigger clock`` with ``--realtime``), this process only listens and logs
+  (see ``hil.processes``). Lockstep: ``can.log`` is in simulation time (the sets counted as the
+  controller counts them), so it compares with a virtual run's; ``--realtime``: receive times.
 
 Passive controllers (``passive``, ``passive-ride``, ``passive-handling``) run the plant's passive
 damper and no controller: the plant's sensor frames are still on the bus (and in the log).
@@ -69,6 +70,11 @@ TIMING_BASIS_LOCKSTEP = (
 TIMING_BASIS_PROCESSES = (
     "separate processes: lateness/overruns from SUSP_STATUS (CycleLatenessMax over "
     "runtime.lateness_window_s, OverrunCount); latency from the receive timestamps in can.log")
+TIMING_BASIS_PROCESSES_LOCKSTEP = (
+    "lockstep (separate processes): cycles counted from the plant's sensor sets run at their "
+    "simulation times, so lateness and overruns are zero by construction and the latency is "
+    "the simulated sensor-to-command age (can.log is in simulation time); the wall-clock round "
+    "trip per cycle is in timing_wallclock.json")
 
 
 @dataclass
@@ -149,14 +155,15 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         from hil.processes import run_separate_processes  # noqa: PLC0415
         if tap is not None:
             raise ValueError("the fault-injection tap works on the virtual bus only")
-        record = run_separate_processes(config, controller, track, speed, duration, seed, bus=bus,
-                                        channel=channel, realtime=realtime, log_path=log_path,
-                                        out_dir=out_dir)
-        timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES}
-        lockstep = {}
+        record, processes = run_separate_processes(config, controller, track, speed, duration, seed,
+                                                   bus=bus, channel=channel, realtime=realtime,
+                                                   log_path=log_path, out_dir=out_dir)
+        timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES if realtime else TIMING_BASIS_PROCESSES_LOCKSTEP}
+        (out_dir / "timing_wallclock.json").write_text(json.dumps(processes.pop("wallclock"), indent=1), "utf-8")
+        lockstep = {"processes": processes}
 
     origin = 0.0
-    if bus != "virtual":
+    if bus != "virtual" and realtime:
         # A wall-clock capture: its first STRUT_POS is cycle 0's sensor frame (at the sensor phase).
         first = first_sensor_time(log_path)
         origin = 0.0 if first is None else first - float(config.plant.sensor_phase_s)
@@ -165,8 +172,13 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                                      speed_kmh=speed, duration_s=duration, seed=seed,
                                      settle_s=settle, **timing_kwargs)
     result["bus"] = bus
+    if tap is not None and hasattr(tap, "faults"):
+        from hil.faults import fault_report  # noqa: PLC0415
+        result["faults"] = fault_report(tap.faults, tap.status, run_end_s=duration)
     if lockstep.get("tap") is not None:
         result["tap"] = lockstep["tap"]
+    if lockstep.get("processes") is not None:
+        result["processes"] = lockstep["processes"]
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=1, sort_keys=False) + "\n", "utf-8")
     if write_report:
         from hil.report import run_report  # noqa: PLC0415
@@ -195,6 +207,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
     channel = channel or f"hil-{os.getpid()}-{next(_channel_ids)}"
     plant_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     ctrl_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) if active else None
+    if ctrl_bus is not None and hasattr(tap, "controller_bus"):
+        ctrl_bus = tap.controller_bus(ctrl_bus)  # a fault tap may make the controller's sends fail
     writer = can.Logger(str(log_path))
     to_ctrl, to_plant = _Delivery(), _Delivery()
     lateness: list[float] = []
@@ -220,14 +234,19 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
             lateness.append(0.0)
             for frame_id, data in frames:
                 msg = _message(frame_id, data, t_cycle)
-                ctrl_bus.send(msg)
-                writer.on_message_received(_log_copy(msg, is_rx=False))
+                try:
+                    ctrl_bus.send(msg)
+                except can.CanError as exc:  # as the runner does: a failed send is a bus fault
+                    core.report_bus_error(t_cycle, f"send failed: {exc}")
 
     def deliver_to_plant(t_now: float) -> None:
         for msg in _receive_all(plant_bus):
             for out in (counter(TO_PLANT, msg, msg.timestamp) if counter else [msg]):
                 to_plant.push(out)
         for msg in to_plant.pop_due(t_now):
+            # Logged as delivered: a command the tap dropped or corrupted is on the log as the
+            # plant saw it (the log is the wire after injection).
+            writer.on_message_received(_log_copy(msg, is_rx=False))
             plant.on_frame(msg)
 
     try:

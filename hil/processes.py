@@ -1,20 +1,44 @@
 """Plant and controller as separate processes on a real bus (udp_multicast or socketcan).
 
+    python -m firmware_py run --interface BUS --channel CH --mode M --trigger lockstep|clock
+        --log DIR/controller.log
     python -m plant_sim run --interface BUS --channel CH --track T ... --lockstep|--realtime
         --metrics-out DIR/plant.npz
-    python -m firmware_py run --interface BUS --channel CH --mode M --trigger frame|clock
-        --duration S
 
-This process only listens on the same channel and logs every frame (``can.log``, timestamps as
-received here: wall clock). The plant's recorder comes back as ``plant.npz``. Lockstep means the
-plant waits for each DAMPER_CMD before its next 10 ms step (``plant_sim run --lockstep``) while the
-controller runs its frame trigger; ``--realtime`` runs both on the wall clock (controller on its
-clock trigger). Passive runs start no controller.
+Across processes a frame's timestamp is the *receiver's* wall-clock time, so the two sides need
+another common time base:
+
+- lockstep (default): the cycle index. The plant sends each cycle's sensor set in a fixed order
+  and waits for the DAMPER_CMD; the controller's lockstep trigger counts the sets and stamps
+  frames and cycles with the simulation times the plant uses (contract and rules in
+  ``firmware_py.lockstep``). The controller makes the same ControllerCore calls as in the
+  in-process virtual harness, so for the same track and seed the DAMPER_CMD sequence is the same
+  (tests/test_hil_processes.py). This process's listener counts the sets the same way and writes
+  ``can.log`` in simulation time (comparable to a virtual run); the wall-clock round trip from
+  each set's first frame to its DAMPER_CMD goes to ``timing_wallclock.json``.
+- ``--realtime``: the wall clock. Plant paced by it, controller on its clock trigger; ``can.log``
+  holds this process's receive times; lateness and overruns come from SUSP_STATUS, the plant's
+  own send lateness from its run statistics.
+
+Start-up order (a ready handshake, so nothing is compiled or imported on the clock):
+
+1. this process opens its listener (receive buffer enlarged like the controller's);
+2. the controller starts with ``$NOTIFY_SOCKET`` pointing at a datagram socket here and says
+   ``READY=1`` (sd_notify) once its bus, log and loop are set up; with ``--realtime`` this process
+   also waits for the controller's first SUSP_STATUS on the bus (the frames really flow);
+3. the plant starts, builds its tables, warms its numba kernels and caches on a throw-away copy,
+   drains its bus and only then sends cycle 0 (lockstep) or starts its clock (real time).
+
+Passive runs start no controller. The plant's recorder comes back as ``plant.npz`` with its run
+statistics (command timeouts, send lateness, warm-up time).
 """
 from __future__ import annotations
 
+import json
 import os
+import secrets
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -24,47 +48,131 @@ from pathlib import Path
 import can
 import numpy as np
 
+from firmware_py.codec import DAMPER_CMD, SUSP_STATUS, sent_frame_ids
+from firmware_py.lockstep import SET_ORDER, SensorSetClock
 from hil.record import RunRecord
 
 DEFAULT_CHANNELS = {"udp_multicast": "239.74.163.2", "socketcan": "vcan0"}
 PLANT_DAMPER = {"sky-cg": "semi-active", "sky-ra": "semi-active", "passive": "passive",
                 "passive-ride": "passive-ride", "passive-handling": "passive-handling"}
 MODE_REQ = {"sky-cg": "SKYHOOK_CG", "sky-ra": "SKYHOOK_RA"}
-STARTUP_S = 3.0          # the controller process opens its bus before the plant's first frame
-SHUTDOWN_S = 10.0
+# Generous: under qemu emulation (hil.vcan_vm) importing python-can and the controller takes tens
+# of seconds; on an ordinary host it is about one.
+READY_TIMEOUT_S = 180.0
+SHUTDOWN_S = 30.0
+# Wall seconds the lockstep plant waits for each DAMPER_CMD: above the controller's set timeout
+# (firmware_py.lockstep.DEFAULT_SET_TIMEOUT_S) with room for an emulated guest.
+LOCKSTEP_TIMEOUT_S = 5.0
 
 
-class _Sniffer(can.Listener):
-    """Logs every frame on the channel; the controller's frames are marked as transmissions."""
+class _Listener(can.Listener):
+    """Logs every frame on the channel; the controller's frames are marked as transmissions.
 
-    def __init__(self, path: Path, controller_ids: frozenset[int]):
+    Lockstep: frames are restamped with their simulation time by the same set counting the
+    controller does (``SensorSetClock``). The plant waits only for DAMPER_CMD, so the
+    controller's SUSP_STATUS of cycle k may arrive after frames of set k + 1. A DAMPER_CMD gets
+    the time of the cycle answering the last set closed (it first closes a set still open: the
+    controller ran it on silence); the controller's other frames get its latest DAMPER_CMD's. The capture is
+    written sorted by simulation time when the run ends. The wall-clock time from a set's first
+    frame to its DAMPER_CMD is kept as the round trip.
+    """
+
+    def __init__(self, path: Path, controller_ids: frozenset[int], set_clock=None):
         self.writer = can.Logger(str(path))
         self.controller_ids = controller_ids
+        self.set_clock = set_clock
         self.count = 0
         self.lock = threading.Lock()
+        self.first_status = threading.Event()
+        self.round_trips_s: list[float] = []
+        self._held: list[can.Message] = []
+        self._set_started_wall: float | None = None
+        self._cycle_time = 0.0          # of the controller's latest DAMPER_CMD
 
     def on_message_received(self, msg: can.Message) -> None:
-        msg.is_rx = msg.arbitration_id not in self.controller_ids
+        wall = time.monotonic()
+        from_controller = msg.arbitration_id in self.controller_ids
+        msg.is_rx = not from_controller
         with self.lock:
-            self.writer.on_message_received(msg)
+            if self.set_clock is None:
+                self.writer.on_message_received(msg)
+            else:
+                self._restamp(msg, from_controller, wall)
+                self._held.append(msg)
             self.count += 1
+        if msg.arbitration_id == SUSP_STATUS:
+            self.first_status.set()
+
+    def _restamp(self, msg: can.Message, from_controller: bool, wall: float) -> None:
+        clock = self.set_clock
+        if from_controller:
+            if msg.arbitration_id == DAMPER_CMD:
+                clock.close_pending()
+                self._cycle_time = clock.k * clock.period_s
+                if self._set_started_wall is not None:
+                    self.round_trips_s.append(wall - self._set_started_wall)
+                    self._set_started_wall = None
+            msg.timestamp = self._cycle_time
+            return
+        if msg.arbitration_id not in SET_ORDER:
+            msg.timestamp = clock.now_s
+            return
+        if not clock.pending and self._set_started_wall is None:
+            self._set_started_wall = wall
+        msg.timestamp, _, _ = clock.accept(msg.arbitration_id)
 
     def stop(self) -> None:
         with self.lock:
+            for msg in sorted(self._held, key=lambda m: m.timestamp):   # stable: send order kept
+                self.writer.on_message_received(msg)
+            self._held.clear()
             self.writer.stop()
 
 
-def _bus(interface: str, channel: str) -> can.BusABC:
+def open_listener_bus(interface: str, channel: str, receive_buffer_bytes: int) -> can.BusABC:
+    """A receive-only view of the channel with the same enlarged socket buffer as the controller."""
+    from firmware_py.bus import set_receive_buffer  # noqa: PLC0415
     kwargs = {"interface": interface, "channel": channel}
     if interface == "udp_multicast":
         kwargs["receive_own_messages"] = False
-    return can.Bus(**kwargs)
+    bus = can.Bus(**kwargs)
+    set_receive_buffer(bus, receive_buffer_bytes)
+    return bus
+
+
+class _ReadySocket:
+    """A private sd_notify socket (abstract namespace): the controller's ``READY=1`` lands here."""
+
+    def __init__(self):
+        self.name = f"@susp-hil-{os.getpid()}-{secrets.token_hex(4)}"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self.sock.bind("\0" + self.name[1:])
+
+    def wait_ready(self, process: subprocess.Popen, timeout_s: float) -> float:
+        started = time.monotonic()
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"controller process exited early ({process.returncode})")
+            remaining = started + timeout_s - time.monotonic()
+            if remaining <= 0:
+                raise RuntimeError(f"controller not ready after {timeout_s:.0f} s")
+            self.sock.settimeout(min(remaining, 0.5))
+            try:
+                payload = self.sock.recv(4096)
+            except socket.timeout:
+                continue
+            if "READY=1" in payload.decode("utf-8", "replace").splitlines():
+                return time.monotonic() - started
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 def run_separate_processes(config, controller: str, track: str, speed_kmh: float, duration_s: float,
                            seed: int, *, bus: str, channel: str | None, realtime: bool,
-                           log_path: Path, out_dir: Path) -> RunRecord:
-    from firmware_py.codec import sent_frame_ids  # noqa: PLC0415
+                           log_path: Path, out_dir: Path) -> tuple[RunRecord, dict]:
+    """One run; returns the plant's record and what the processes reported (``info``; its
+    ``wallclock`` part holds the figures that differ from run to run)."""
     channel = channel or DEFAULT_CHANNELS[bus]
     npz_path = out_dir / "plant.npz"
     config_args = ["--config", config.source] if config.source != "<defaults>" else []
@@ -72,29 +180,38 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     plant_cmd = [sys.executable, "-m", "plant_sim", "run", "--interface", bus, "--channel", channel,
                  "--track", track, "--speed-kmh", repr(speed_kmh), "--duration", repr(duration_s),
                  "--seed", str(seed), "--damper", PLANT_DAMPER[controller],
-                 "--realtime" if realtime else "--lockstep", "--metrics-out", str(npz_path), *config_args]
+                 "--realtime" if realtime else "--lockstep", "--lockstep-timeout", repr(LOCKSTEP_TIMEOUT_S),
+                 "--metrics-out", str(npz_path), *config_args]
     if active:
         plant_cmd += ["--mode-req", MODE_REQ[controller]]
     ctrl_cmd = [sys.executable, "-m", "firmware_py", "run", "--interface", bus, "--channel", channel,
-                "--mode", controller, "--trigger", "clock" if realtime else "frame", "-q", *config_args]
+                "--mode", controller, "--trigger", "clock" if realtime else "lockstep",
+                "--log", str(out_dir / "controller.log"), "-q", *config_args]
 
-    sniffer_bus = _bus(bus, channel)
-    sniffer = _Sniffer(log_path, sent_frame_ids())
-    notifier = can.Notifier(sniffer_bus, [sniffer], timeout=0.05)
+    set_clock = None if realtime else SensorSetClock(config.runtime.period_s, config.plant.sensor_phase_s)
+    listener_bus = open_listener_bus(bus, channel, config.bus.receive_buffer_bytes)
+    listener = _Listener(log_path, sent_frame_ids(), set_clock)
+    notifier = can.Notifier(listener_bus, [listener], timeout=0.05)
+    ready = _ReadySocket()
     ctrl = None
+    info: dict = {"bus": bus, "channel": channel, "pacing": "realtime" if realtime else "lockstep"}
+    wall: dict = {"note": "wall-clock figures of this run (not reproducible; kept out of metrics.json)"}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    plant_timeout = READY_TIMEOUT_S + (duration_s * 50.0 if not realtime else duration_s + 10.0)
     try:
         with open(out_dir / "processes.log", "w", encoding="utf-8") as plog:
             if active:
-                ctrl = subprocess.Popen(ctrl_cmd, stdout=plog, stderr=subprocess.STDOUT, env=env)
-                time.sleep(STARTUP_S)
-                if ctrl.poll() is not None:
-                    raise RuntimeError(f"controller process exited early ({ctrl.returncode}); "
-                                       f"see {out_dir / 'processes.log'}")
+                plog.write("$ " + " ".join(ctrl_cmd) + "\n")
+                plog.flush()
+                ctrl = subprocess.Popen(ctrl_cmd, stdout=plog, stderr=subprocess.STDOUT,
+                                        env=dict(env, NOTIFY_SOCKET=ready.name))
+                wall["controller_ready_s"] = round(ready.wait_ready(ctrl, READY_TIMEOUT_S), 3)
+                if realtime and not listener.first_status.wait(READY_TIMEOUT_S):
+                    raise RuntimeError("no SUSP_STATUS from the controller on the bus")
             plog.write("$ " + " ".join(plant_cmd) + "\n")
             plog.flush()
             plant = subprocess.run(plant_cmd, stdout=plog, stderr=subprocess.STDOUT, env=env,
-                                   timeout=max(60.0, 20.0 * duration_s), check=False)
+                                   timeout=plant_timeout, check=False)
             if plant.returncode != 0:
                 raise RuntimeError(f"plant process failed ({plant.returncode}); see {out_dir / 'processes.log'}")
     finally:
@@ -105,15 +222,31 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
             except subprocess.TimeoutExpired:
                 ctrl.kill()
                 ctrl.wait()
-        time.sleep(0.2)   # the last frames reach the sniffer
+        if ctrl is not None:
+            info["controller_returncode"] = ctrl.returncode
+        ready.close()
+        time.sleep(0.2)   # the last frames reach the listener
         notifier.stop()
-        sniffer.stop()
-        sniffer_bus.shutdown()
-    return record_from_npz(npz_path, config)
+        listener.stop()
+        listener_bus.shutdown()
+    info["frames_logged"] = listener.count
+    if set_clock is not None:
+        info["lockstep_sets"] = {"complete": set_clock.sets_complete, "incomplete": set_clock.sets_incomplete,
+                                 "resyncs": set_clock.resyncs}
+        if listener.round_trips_s:
+            rt = np.asarray(listener.round_trips_s) * 1e3
+            wall["set_to_command_round_trip_ms"] = {"p50": float(np.percentile(rt, 50)), "p99": float(np.percentile(rt, 99)),
+                                     "max": float(rt.max()), "sets": int(rt.size)}
+    record, plant_stats = record_from_npz(npz_path, config)
+    wall["plant_warm_up_s"] = plant_stats.pop("warm_up_s", None)
+    info["plant"] = plant_stats
+    info["wallclock"] = wall
+    return record, info
 
 
-def record_from_npz(path: Path, config) -> RunRecord:
-    """The plant's recorder saved by ``plant_sim run --metrics-out`` (PlantRecorder.to_npz)."""
+def record_from_npz(path: Path, config) -> tuple[RunRecord, dict]:
+    """The plant's recorder saved by ``plant_sim run --metrics-out`` (PlantRecorder.to_npz) and
+    the run statistics stored with it."""
     from plant_sim import dynamics  # noqa: PLC0415
     from plant_sim.vehicle import PlantRecorder  # noqa: PLC0415
     from hil.harness import record_from_recorder  # noqa: PLC0415
@@ -121,7 +254,8 @@ def record_from_npz(path: Path, config) -> RunRecord:
         fs = float(data["sample_rate_hz"])
         rec = PlantRecorder(1, fs, data["static_tire_load"], data["free_stroke_bump"], data["free_stroke_rebound"])
         columns = np.column_stack([data[name] for name in dynamics.REC_NAMES])
+        stats = json.loads(str(data["run_stats"])) if "run_stats" in data.files else {}
     buffer = rec.reserve(columns.shape[0])
     buffer[: columns.shape[0]] = columns
     rec.rows = columns.shape[0]
-    return record_from_recorder(rec, config)
+    return record_from_recorder(rec, config), stats

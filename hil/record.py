@@ -68,8 +68,16 @@ def read_bus_trace(log_path: Path, time_origin_s: float = 0.0) -> BusTrace:
         key = f"0x{msg.arbitration_id:03X}"
         per_id[key] = per_id.get(key, 0) + 1
         fid = msg.arbitration_id
+        # Only well-formed 11-bit data frames of the contract are signals; a flood of foreign or
+        # malformed frames (fault injection) is counted above and nothing more.
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or len(msg.data) != 8:
+            continue
         if fid in sensor:
             sensor[fid].append(msg.timestamp)
+        elif msg.is_rx:
+            # DAMPER_CMD/SUSP_STATUS are the controller's own (T) frames; the same IDs arriving
+            # from elsewhere (an ID flood) are foreign traffic, not its commands.
+            continue
         elif fid == DAMPER_CMD:
             sig = decoder.decode(fid, bytes(msg.data))
             cmd_t.append(msg.timestamp)

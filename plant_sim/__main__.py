@@ -48,12 +48,40 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
-def _open_bus(args):
+def _open_bus(args, receive_buffer_bytes: int):
     import can  # noqa: PLC0415
+    from firmware_py.bus import set_receive_buffer  # noqa: PLC0415
     kwargs = {"interface": args.interface, "channel": args.channel}
     if args.interface == "udp_multicast":
         kwargs["receive_own_messages"] = False
-    return can.Bus(**kwargs)
+    bus = can.Bus(**kwargs)
+    # the controller's commands must not be dropped while the plant integrates
+    set_receive_buffer(bus, receive_buffer_bytes)
+    return bus
+
+
+def _warm_up(plant) -> float:
+    """Compiles (or loads from numba's cache) every kernel the run uses and fills the encoder's
+    and decoder's caches, on a throw-away copy, so none of it happens after the clock starts.
+    Returns the wall seconds it took."""
+    import copy  # noqa: PLC0415
+    import can  # noqa: PLC0415
+    from firmware_py.codec import FrameEncoder  # noqa: PLC0415
+    started = time.monotonic()
+    scratch = copy.deepcopy(plant)
+    for k in range(3):
+        scratch.sensor_frames(k * CYCLE_S)
+    frame_id, data = FrameEncoder().encode("DAMPER_CMD", {f"Current_{c}": 1.0 for c in ("FL", "FR", "RL", "RR")})
+    scratch.on_frame(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), t_s=3 * CYCLE_S)
+    scratch.advance(5 * CYCLE_S)
+    return time.monotonic() - started
+
+
+def _drain(bus) -> int:
+    drained = 0
+    while bus.recv(timeout=0.0) is not None:
+        drained += 1
+    return drained
 
 
 def _cmd_run(args) -> int:
@@ -65,48 +93,57 @@ def _cmd_run(args) -> int:
                          mode_request=ControlMode[args.mode_req])
     duration = args.duration if args.duration is not None else track.default_duration_s()
     n_cycles = int(math.floor(duration / CYCLE_S + 1e-9))
-    bus = _open_bus(args)
+    warm_s = _warm_up(plant)
+    bus = _open_bus(args, config.bus.receive_buffer_bytes)
     try:
+        stale = _drain(bus)   # e.g. a clock-driven controller's commands sent before we started
         if args.realtime:
-            _run_realtime(plant, bus, n_cycles)
+            stats = _run_realtime(plant, bus, n_cycles)
         else:
-            _run_lockstep(plant, bus, n_cycles, args.lockstep_timeout)
+            stats = _run_lockstep(plant, bus, n_cycles, args.lockstep_timeout)
         plant.advance(n_cycles * CYCLE_S)
     finally:
         bus.shutdown()
+    stats.update(cycles=n_cycles, warm_up_s=round(warm_s, 3), stale_frames_drained=stale,
+                 damper_cmd_accepted=plant.stats["damper_cmd_accepted"],
+                 damper_cmd_discarded=plant.stats["damper_cmd_discarded"],
+                 sensor_frames_sent=plant.stats["frames_sent"])
+    print("plant: " + json.dumps(stats), flush=True)
     if args.metrics_out:
         plant.recorder.to_npz(args.metrics_out, damper_cmd_accepted=plant.stats["damper_cmd_accepted"],
-                              damper_cmd_discarded=plant.stats["damper_cmd_discarded"])
+                              damper_cmd_discarded=plant.stats["damper_cmd_discarded"],
+                              run_stats=json.dumps(stats))
     return 0
 
 
-def _run_lockstep(plant, bus, n_cycles: int, timeout_s: float) -> None:
-    """One 10 ms step per cycle: send the cycle's sensor frames, then wait (up to timeout_s of
-    wall time) for the controller's DAMPER_CMD; it acts from the plant's current time. The
-    controller's first cycle is due only after its first input (scheduler semantics), so cycle 0
-    does not wait."""
+def _run_lockstep(plant, bus, n_cycles: int, timeout_s: float) -> dict:
+    """The lockstep contract of ``firmware_py.lockstep``: per cycle k, send the sensor set (in
+    ``sensor_frames`` order), then wait (up to timeout_s of wall time) for the controller's
+    DAMPER_CMD. It acts from the simulation time ``(k + 1) P``, the cycle time the controller's
+    lockstep trigger gives it (as in the in-process virtual harness). A cycle without an answer
+    keeps the previous command and is counted."""
+    timeouts = 0
     for k in range(n_cycles):
         for msg in plant.sensor_frames(k * CYCLE_S):
             bus.send(msg)
-        if k == 0:
-            continue
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                break
-            msg = bus.recv(timeout=remaining)
+            msg = bus.recv(timeout=remaining) if remaining > 0.0 else None
             if msg is None:
+                timeouts += 1
                 break
             if msg.arbitration_id == DAMPER_CMD:
-                plant.on_frame(msg, t_s=plant.time_s)
+                plant.on_frame(msg, t_s=(k + 1) * CYCLE_S)
                 break
+    return {"pacing": "lockstep", "command_timeouts": timeouts}
 
 
-def _run_realtime(plant, bus, n_cycles: int) -> None:
+def _run_realtime(plant, bus, n_cycles: int) -> dict:
     """Paced by the wall clock: simulation time = wall time since start; commands act from the
-    simulation time they were received at."""
+    simulation time they were received at. Returns how late the sensor sets left."""
     phase = plant.config.plant.sensor_phase_s
+    lateness = []
     start = time.monotonic()
     for k in range(n_cycles):
         due = start + k * CYCLE_S + phase
@@ -117,8 +154,15 @@ def _run_realtime(plant, bus, n_cycles: int) -> None:
             msg = bus.recv(timeout=due - now)
             if msg is not None and msg.arbitration_id == DAMPER_CMD:
                 plant.on_frame(msg, t_s=max(time.monotonic() - start, plant.time_s))
+        lateness.append(time.monotonic() - due)
         for msg in plant.sensor_frames(k * CYCLE_S):
             bus.send(msg)
+    late = sorted(lateness)
+    return {"pacing": "realtime",
+            "send_lateness_ms_p50": round(late[len(late) // 2] * 1e3, 3) if late else 0.0,
+            "send_lateness_ms_p99": round(late[int(0.99 * (len(late) - 1))] * 1e3, 3) if late else 0.0,
+            "send_lateness_ms_max": round(late[-1] * 1e3, 3) if late else 0.0,
+            "cycles_late_over_one_period": sum(1 for x in lateness if x >= CYCLE_S)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,7 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--lockstep", action="store_true", help="one step per DAMPER_CMD (default)")
     pace.add_argument("--realtime", action="store_true", help="paced by the wall clock")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0, help="wall seconds to wait for DAMPER_CMD")
+    p.add_argument("--lockstep-timeout", type=float, default=2.0,
+                   help="wall seconds to wait for each DAMPER_CMD (longer than the controller's "
+                        "set timeout, firmware_py.lockstep.DEFAULT_SET_TIMEOUT_S)")
     p.add_argument("--metrics-out", help="write the recorder as .npz")
     return parser
 

@@ -83,3 +83,21 @@ def evaluate(table: AxleTable, quantity: int, travel_m: float) -> tuple[float, f
         return v + g * (travel_m - edge), g
     d = travel_m - x[k]
     return ((c[0] * d + c[1]) * d + c[2]) * d + c[3], (3 * c[0] * d + 2 * c[1]) * d + c[2]
+
+
+def pack_for_kernel(tables: tuple[AxleTable, AxleTable]) -> tuple[np.ndarray, list[tuple[float, float, float, int]]]:
+    """The two axles' tables in the layout of ``dynamics`` (kin[axle, interval, :]: every
+    quantity's four cubic coefficients, then the interval's first node; one interval's data is
+    contiguous, so a lookup of all quantities touches a few cache lines) and per axle the grid
+    (first node, last node, 1 / step, number of intervals)."""
+    n_int = max(t.coef.shape[2] for t in tables)
+    n_q = len(QUANTITIES)
+    kin = np.zeros((len(tables), n_int, 4 * n_q + 1))
+    grids = []
+    for axle, table in enumerate(tables):
+        m = table.coef.shape[2]
+        kin[axle, :m, :4 * n_q] = table.coef.transpose(2, 0, 1).reshape(m, 4 * n_q)
+        kin[axle, :m, 4 * n_q] = table.travel_nodes[:-1]
+        x = table.travel_nodes
+        grids.append((float(x[0]), float(x[-1]), (len(x) - 1) / (float(x[-1]) - float(x[0])), m))
+    return kin, grids

@@ -50,7 +50,7 @@ def linearised_stiffness(config: Config) -> tuple[np.ndarray, np.ndarray]:
         A[:, j] = (cols[0] - cols[1]) / (2.0 * JACOBIAN_STEP)
     M = np.zeros((3, 3))
     ra = np.zeros(5)
-    dyn._mass_matrix_at(np.zeros(4), args[1], args[2], args[3], args[4], args[5], args[0], M, ra)
+    dyn._mass_matrix_at(np.zeros(4), args[0], args[1], M, ra)
     v = config.vehicle
     weights = np.array([M[0, 0], M[1, 1], M[2, 2], v.mass_wheel_front_kg, v.mass_wheel_front_kg,
                         v.mass_wheel_rear_kg, v.mass_wheel_rear_kg])

@@ -6,6 +6,17 @@ delay). Random tracks are synthesised from the seed alone (numpy Generator), so 
 the road bit for bit. Every profile is exactly zero for x <= 0 and fades in smoothly (raised
 cosine over ``FADE_IN_M``) so the vehicle starts at its static equilibrium on a flat road.
 
+Tire enveloping: a tire does not follow the road at one point. Its footprint bridges waves of
+the order of its contact length, so the road input it transmits to the wheel is an *effective*
+profile. The plant sees ``Track.enveloped(L)``, the fixed-footprint moving average of the road over
+the contact length L (``suspension.tire_contact_length_m``): the simplest of the enveloping
+models for ride studies over short unevenness (Pacejka, *Tire and Vehicle Dynamics*, ch. 10, the
+effective road height; the two-point follower and Schmeitz's tandem elliptical cams are its
+refinements, which also shape the response to single steps). A sinusoid of wavelength λ passes
+with gain |sin(π L / λ) / (π L / λ)|: long waves unchanged (0.98 at λ = 10 L), zero at λ = L. The
+rear axle reads the same effective profile one wheelbase later (the vehicle does the delay).
+``make_track`` applies the configured contact length unless told otherwise.
+
 ISO 5008's smooth and rough tracks are not public: they are synthesised as ISO 8608 random roads
 (displacement PSD G(n) = G(n0) (n / n0)^-2, n0 = 0.1 cycle/m) of a stated class, with a
 frequency-dependent left/right coherence (long waves common to both tracks, short ones
@@ -13,6 +24,7 @@ independent), as is usual for two-track road models.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -48,18 +60,65 @@ class TrackSpec:
     stream: str = ""
 
 
+def envelope_profile(z: np.ndarray, dx: float, contact_length_m: float) -> np.ndarray:
+    """Moving average over the tire contact length of a profile sampled every ``dx`` (last axis).
+
+    Each grid sample stands for the cell [x - dx/2, x + dx/2]; the window [x - L/2, x + L/2]
+    weighs every cell by its overlap with it (fractional end cells), so any L, not only odd
+    multiples of dx, is represented, and the weights sum to one (a constant passes unchanged).
+    Before the start the road is flat at its first value, past the end it is held at its last
+    (as ``Track.profile`` evaluates it). L <= 0 returns the profile unchanged (point contact).
+    """
+    z = np.asarray(z, float)
+    if contact_length_m <= 0.0:
+        return z.copy()
+    half = 0.5 * contact_length_m / dx          # half window in samples
+    m = int(math.ceil(half - 0.5))               # outermost tap touched by the window
+    offsets = np.arange(-m, m + 1, dtype=float)
+    weights = np.clip(np.minimum(offsets + 0.5, half) - np.maximum(offsets - 0.5, -half), 0.0, None)
+    weights /= weights.sum()
+    pad = [(0, 0)] * (z.ndim - 1) + [(m, m)]
+    padded = np.pad(z, pad, mode="edge")
+    out = np.zeros_like(z)
+    n = z.shape[-1]
+    for j, w in enumerate(weights):
+        out += w * padded[..., j:j + n]
+    return out
+
+
 class Track:
-    """A sampled two-track profile with C1-smooth (cubic Hermite) evaluation."""
+    """A sampled two-track profile with C1-smooth (cubic Hermite) evaluation.
+
+    ``contact_length_m`` is the tire enveloping applied to the road (0: the road itself); the
+    unfiltered road is kept so ``enveloped`` always filters the road, never an already filtered
+    profile."""
 
     def __init__(self, name: str, x0: float, dx: float, left: np.ndarray, right: np.ndarray,
-                 length_m: float, speed_kmh: float, description: str):
+                 length_m: float, speed_kmh: float, description: str, contact_length_m: float = 0.0):
         self.name, self.description = name, description
         self.length_m = float(length_m)
         self.speed_kmh = float(speed_kmh)
         self._x0, self._dx = float(x0), float(dx)
-        self._z = np.stack([np.asarray(left, float), np.asarray(right, float)])
+        self._road_z = np.stack([np.asarray(left, float), np.asarray(right, float)])
+        self.contact_length_m = max(0.0, float(contact_length_m))
+        self._z = envelope_profile(self._road_z, self._dx, self.contact_length_m)
         # Slopes by central differences (one-sided at the ends) for the Hermite interpolant.
         self._dz = np.gradient(self._z, self._dx, axis=1)
+
+    def enveloped(self, contact_length_m: float) -> "Track":
+        """The effective profile a tire with this contact length transmits (see the module
+        docstring); ``self`` when that is already this track's enveloping."""
+        if max(0.0, float(contact_length_m)) == self.contact_length_m:
+            return self
+        return Track(self.name, self._x0, self._dx, self._road_z[0], self._road_z[1], self.length_m,
+                     self.speed_kmh, self.description, contact_length_m)
+
+    def road_profile(self, x_m) -> tuple[np.ndarray, np.ndarray]:
+        """The road itself (before the tire's enveloping), linear between samples."""
+        x = np.asarray(x_m, float)
+        grid = self._x0 + self._dx * np.arange(self._road_z.shape[1])
+        out = [np.where(x <= self._x0, 0.0, np.interp(x, grid, z)) for z in self._road_z]
+        return out[0], out[1]
 
     @property
     def speed_m_per_s(self) -> float:
@@ -146,9 +205,17 @@ def iso8608_pair(gd_n0: float, length_m: float, rng: np.random.Generator,
     return (left - left[0]) * fade, (right - right[0]) * fade
 
 
-def _iso_builder(cls: str):
+def iso8608_upper_limit(cls: str) -> float:
+    """Upper limit of an ISO 8608 class's G(n0): a class spans a factor 4 around its geometric
+    mean (half to twice it); the upper limit of a class is the lower limit of the next."""
+    return 2.0 * ISO8608_GD_N0[cls]
+
+
+def _iso_builder(cls: str, gd_n0: float | None = None):
+    gd = ISO8608_GD_N0[cls] if gd_n0 is None else gd_n0
+
     def build(spec: TrackSpec, rng: np.random.Generator):
-        left, right = iso8608_pair(ISO8608_GD_N0[cls], spec.length_m, rng)
+        left, right = iso8608_pair(gd, spec.length_m, rng)
         return left, right, _GRID_DX_M
     return build
 
@@ -228,18 +295,30 @@ def _bump_builder(both: bool):
     return build
 
 
-# ISO 5008 stand-ins: classes chosen so the passive vehicle's heave r.m.s. is of the order of
-# the reference's table (see plant_sim/PARAMETERS.md for the measured values).
+# ISO 5008 stand-ins (the standard's profiles are not public): ISO 8608 roads, waviness w = 2
+# (the standard's default), at the UPPER LIMIT of a class, chosen so that the passive vehicle's
+# heave r.m.s. on both of the reference's speeds is of the order of [T]'s table 5 (measured values
+# in plant_sim/PARAMETERS.md). ISO 5008's rough track is a severe test track on which the
+# reference's passive vehicle lifts a wheel at 10 km/h: the upper limit of class F (very poor,
+# the worst of the unpaved roads) reproduces 5 km/h and lift-off at 10 km/h; the class means
+# F and G bracket it (F: 2.5x too smooth at 10 km/h without lift-off, G: end-stop contact on
+# most waves). The smooth track is the upper limit of class D (poor).
 ISO_SMOOTH_CLASS = "D"
 ISO_ROUGH_CLASS = "F"
+ISO_SMOOTH_GD_N0 = iso8608_upper_limit(ISO_SMOOTH_CLASS)
+ISO_ROUGH_GD_N0 = iso8608_upper_limit(ISO_ROUGH_CLASS)
 
 
 def _specs() -> dict[str, TrackSpec]:
     specs = [
-        TrackSpec("iso-smooth", 10.0, f"ISO 5008 smooth-track stand-in: ISO 8608 class {ISO_SMOOTH_CLASS}, "
-                  "200 m, left/right coherence exp(-n/0.15)", 200.0, _iso_builder(ISO_SMOOTH_CLASS)),
-        TrackSpec("iso-rough", 10.0, f"ISO 5008 rough-track stand-in: ISO 8608 class {ISO_ROUGH_CLASS}, "
-                  "100 m, left/right coherence exp(-n/0.15)", 100.0, _iso_builder(ISO_ROUGH_CLASS)),
+        TrackSpec("iso-smooth", 10.0, "ISO 5008 smooth-track stand-in (not the standard's profile): ISO 8608 "
+                  f"class {ISO_SMOOTH_CLASS} at its upper limit, G(0.1/m) = {ISO_SMOOTH_GD_N0 * 1e6:.0f}e-6 m^3, "
+                  "w = 2, 200 m, left/right coherence exp(-n/0.15)", 200.0,
+                  _iso_builder(ISO_SMOOTH_CLASS, ISO_SMOOTH_GD_N0)),
+        TrackSpec("iso-rough", 10.0, "ISO 5008 rough-track stand-in (not the standard's profile): ISO 8608 "
+                  f"class {ISO_ROUGH_CLASS} at its upper limit, G(0.1/m) = {ISO_ROUGH_GD_N0 * 1e6:.0f}e-6 m^3, "
+                  "w = 2, 100 m, left/right coherence exp(-n/0.15)", 100.0,
+                  _iso_builder(ISO_ROUGH_CLASS, ISO_ROUGH_GD_N0)),
         TrackSpec("washboard-sym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 8 mm/f[Hz], "
                   "left = right", 120.0, _washboard_builder(False)),
         TrackSpec("washboard-asym", WASHBOARD_SPEED_KMH, "16 sinusoids 0.25-8 Hz at 10 km/h, A = 8 mm/f[Hz], "
@@ -264,8 +343,18 @@ def _specs() -> dict[str, TrackSpec]:
 TRACKS: dict[str, TrackSpec] = _specs()
 
 
-def make_track(name: str, seed: int = 0, speed_kmh: float | None = None) -> Track:
-    """The named track, reproducible from ``seed``; ``speed_kmh`` defaults to the track's own."""
+@functools.lru_cache(maxsize=1)
+def default_contact_length_m() -> float:
+    """``suspension.tire_contact_length_m`` of the shipped configuration."""
+    from firmware_py.config import load_config  # noqa: PLC0415  (config is heavy; tracks load without it)
+    return float(load_config().suspension.tire_contact_length_m)
+
+
+def make_track(name: str, seed: int = 0, speed_kmh: float | None = None,
+               contact_length_m: float | None = None) -> Track:
+    """The named track, reproducible from ``seed``; ``speed_kmh`` defaults to the track's own.
+    The profile is enveloped by the tire contact length (default: the shipped configuration's
+    ``suspension.tire_contact_length_m``; 0 gives the road itself)."""
     try:
         spec = TRACKS[name]
     except KeyError:
@@ -273,7 +362,8 @@ def make_track(name: str, seed: int = 0, speed_kmh: float | None = None) -> Trac
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), _stable_hash(spec.stream or name)]))
     left, right, dx = spec.builder(spec, rng)
     speed = spec.default_speed_kmh if speed_kmh is None else float(speed_kmh)
-    return Track(name, 0.0, dx, left, right, spec.length_m, speed, spec.description)
+    contact = default_contact_length_m() if contact_length_m is None else float(contact_length_m)
+    return Track(name, 0.0, dx, left, right, spec.length_m, speed, spec.description, contact)
 
 
 def make_step_track(height_m: float, at_m: float = 5.0, length_m: float = 20.0, ramp_m: float = 0.05,

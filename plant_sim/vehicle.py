@@ -7,6 +7,7 @@ static equilibrium on the flat lead-in of the track).
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -19,7 +20,7 @@ from firmware_py.damper import DamperCharacteristic
 from firmware_py.types import ControlMode
 
 from plant_sim import dynamics as dyn
-from plant_sim.kintables import Q_S, build_tables, evaluate
+from plant_sim.kintables import Q_S, build_tables, evaluate, pack_for_kernel
 from plant_sim.tracks import Track
 
 CORNERS = ("fl", "fr", "rl", "rr")
@@ -32,31 +33,41 @@ ZETA_PASSIVE_HANDLING = 0.7
 FRAME_SPACING_S = 0.25e-3
 SENSOR_PERIOD_S = 0.01
 MODE_REQ_EVERY = 10
-FINITE_DIFFERENCE_STEP_M = 1e-6
 
 
 @dataclass(frozen=True)
 class DegressivePassiveDamper:
     """The "real" passive damper (THEORY.md §6: non-linear, degressive, rebound stiffer than
-    bump). Damper side (force along the strut per strut speed). Linear below the knee, a quarter
-    (bump) / a third (rebound) of that slope above it. Derived from the per-corner heave critical
-    damping at the wheel C_cr = 2 sqrt(k_eff m_corner) (29.6 kN s/m): low-speed bump 0.20 C_cr,
-    rebound 0.60 C_cr at the wheel, i.e. a bump/rebound split of 1:3 with a mean of 0.4 C_cr,
-    ordinary practice for heavy off-road vehicles; knees at 0.10 m/s (bump) and 0.15 m/s
-    (rebound) damper speed."""
+    bump). Damper side (force along the strut per strut speed), piecewise linear: the low-speed
+    slope up to a knee, a fraction of it above (the blow-off valves open).
+
+    A heavy off-road vehicle's production damper is tuned for handling, payload and end-stop
+    protection, i.e. firmer than the ride optimum (zeta ~ 0.3) at low speed, and opens up at
+    high damper speed so that impacts are not transmitted. In fractions of the per-corner heave
+    critical damping at the wheel C_cr = 2 sqrt(k_eff m_corner) (29.85 kN s/m), at the wheel:
+
+    * bump: 0.35 C_cr up to 0.15 m/s damper speed, then half that slope (0.175 C_cr);
+    * rebound: 0.85 C_cr up to 0.20 m/s, then 0.4 of it (0.34 C_cr): rebound/bump 2.4 at low
+      speed, 1.9 at high speed; low-speed mean 0.6 C_cr (between the linear ride 0.3 and
+      handling 0.7 references), high-speed mean 0.26 C_cr.
+
+    With MR0 = 0.69 (damper side = wheel side / MR0^2, C_cr/MR0^2 = 62.7 kN s/m): bump 21.9 /
+    11.0 kN s/m, rebound 53.3 / 21.3 kN s/m; force at 1 m/s damper speed: bump 12.6 kN, rebound
+    27.7 kN, inside the semi-active range's 13.2 ... 39.5 kN at that speed except for the softer
+    bump blow-off. ``python -m hil`` plots it against the semi-active range (F-v plot)."""
     bump_low_Ns_per_m: float
     bump_high_Ns_per_m: float
     rebound_low_Ns_per_m: float
     rebound_high_Ns_per_m: float
-    knee_bump_m_per_s: float = 0.10
-    knee_rebound_m_per_s: float = 0.15
+    knee_bump_m_per_s: float = 0.15
+    knee_rebound_m_per_s: float = 0.20
 
     @classmethod
     def for_vehicle(cls, critical_wheel_Ns_per_m: float, motion_ratio: float) -> "DegressivePassiveDamper":
         to_damper = 1.0 / (motion_ratio * motion_ratio)
-        bump = 0.20 * critical_wheel_Ns_per_m * to_damper
-        rebound = 0.60 * critical_wheel_Ns_per_m * to_damper
-        return cls(bump, bump / 4.0, rebound, rebound / 3.0)
+        bump = 0.35 * critical_wheel_Ns_per_m * to_damper
+        rebound = 0.85 * critical_wheel_Ns_per_m * to_damper
+        return cls(bump, bump * 0.5, rebound, rebound * 0.4)
 
     def force(self, strut_velocity_m_per_s: float) -> float:
         """Force along the strut resisting compression (N) at strut velocity (compression +)."""
@@ -69,6 +80,10 @@ class DegressivePassiveDamper:
             return self.rebound_low_Ns_per_m * v
         return -(self.rebound_low_Ns_per_m * self.knee_rebound_m_per_s
                  + self.rebound_high_Ns_per_m * (-v - self.knee_rebound_m_per_s))
+
+
+def _command_time(item) -> float:
+    return item[0]
 
 
 def actuator_natural_frequency_rad_s(bandwidth_hz: float) -> float:
@@ -205,20 +220,28 @@ class VehiclePlant:
         P[dyn.P_CB_LO], P[dyn.P_CB_HI] = pd.bump_low_Ns_per_m, pd.bump_high_Ns_per_m
         P[dyn.P_CR_LO], P[dyn.P_CR_HI] = pd.rebound_low_Ns_per_m, pd.rebound_high_Ns_per_m
         P[dyn.P_VK_B], P[dyn.P_VK_R] = pd.knee_bump_m_per_s, pd.knee_rebound_m_per_s
-        P[dyn.P_FD_STEP] = FINITE_DIFFERENCE_STEP_M
         P[dyn.P_REC_ENERGY] = 1.0 if record_energy else 0.0
+        P[dyn.P_TRACK_X0], P[dyn.P_TRACK_DX] = track._x0, track._dx
+        P[dyn.P_TC0:dyn.P_TC0 + 6] = self.tc_design.ravel()
+        P[dyn.P_IMU:dyn.P_IMU + 3] = v.imu_position_m
+        P[dyn.P_SEAT:dyn.P_SEAT + 3] = v.seat_position_m
+        self._kin, grids = pack_for_kernel(self.tables)
+        for axle, (lo, hi, inv_step, n_int) in enumerate(grids):
+            P[dyn.P_KIN_LO + axle], P[dyn.P_KIN_HI + axle] = lo, hi
+            P[dyn.P_KIN_INV_STEP + axle], P[dyn.P_KIN_N_INT + axle] = inv_step, n_int
         self.params = P
-        self._cur_bp = np.array(self.characteristic.current_A, float)
-        self._coef_bp = np.array(self.characteristic.coefficient_wheel_Ns_per_m, float)
-        self._track_z = np.ascontiguousarray(track._z)
-        self._track_dz = np.ascontiguousarray(track._dz)
-        self._imu = np.array(v.imu_position_m, float)
-        self._seat = np.array(v.seat_position_m, float)
+        self._damper_table = np.array([self.characteristic.current_A, self.characteristic.coefficient_wheel_Ns_per_m],
+                                      float)
+        self._road = np.ascontiguousarray(np.stack([track._z, track._dz]))
+        self._current_min_A = float(self.characteristic.current_min_A)
+        self._current_max_A = float(self.characteristic.current_max_A)
         self.state = np.zeros(dyn.N_STATE)
         self.state[14:18] = d.deenergised_current_A
         self.steps = 0
         self._current_command = np.full(4, d.deenergised_current_A)
-        self._pending: list[tuple[float, np.ndarray]] = []
+        self._deenergised = (float(d.deenergised_current_A),) * 4
+        self._hold_s = float(d.command_hold_s)
+        self._pending: list[tuple[float, tuple[float, float, float, float]]] = []
         self._last_command_s: float | None = None
         self._deenergised_at: float | None = None
         self.recorder = PlantRecorder(max(1, int(round(pc.step_hz / record_hz))) if record_hz > 0 else 0, pc.step_hz,
@@ -238,6 +261,7 @@ class VehiclePlant:
         self._diag = np.zeros(dyn.N_DIAG)
         self._xdot = np.zeros(dyn.N_STATE)
         self._final = np.zeros(dyn.N_FINAL)
+        self._work = dyn.new_work()
         self._final_at_step = -1
 
     # ----------------------------------------------------------------------------------------
@@ -246,55 +270,62 @@ class VehiclePlant:
         return self.steps * self.step_s
 
     def _kernel_args(self):
-        front, rear = self.tables
-        return (self.params, front.travel_nodes, front.coef, rear.travel_nodes, rear.coef, self.tc_design,
-                self._cur_bp, self._coef_bp, self._track_z, self._track_dz, self.track._x0, self.track._dx)
+        """(P, kin, damper_table, road): the arrays every kernel entry point takes."""
+        return self.params, self._kin, self._damper_table, self._road
 
     def apply_currents(self, currents_A, t_s: float) -> None:
         """Commanded currents (A, fl fr rl rr) reaching the damper drivers at t_s; they act from
         the first integration step at or after t_s, through the actuator dynamics. Without a new
         command for ``damper.command_hold_s`` the drivers de-energise."""
-        cmd = np.clip(np.asarray(currents_A, float), self.characteristic.current_min_A, self.characteristic.current_max_A)
-        self._pending.append((float(t_s), cmd))
-        self._pending.sort(key=lambda item: item[0])
+        lo, hi = self._current_min_A, self._current_max_A
+        item = (float(t_s), tuple(min(max(float(c), lo), hi) for c in currents_A))
+        pending = self._pending
+        # Commands normally arrive in time order; equal times keep their arrival order.
+        if pending and pending[-1][0] > item[0]:
+            bisect.insort_right(pending, item, key=_command_time)
+        else:
+            pending.append(item)
 
     def _command_schedule(self, t_end: float) -> tuple[np.ndarray, np.ndarray]:
         """Command switching times within [now, t_end] including the driver's hold timeout."""
-        hold = self.config.damper.command_hold_s
-        off = np.full(4, self.config.damper.deenergised_current_A)
-        times, values = [-math.inf], [self._current_command.copy()]
-        keep = []
-        for t_cmd, cmd in self._pending:
+        hold, off, timeout = self._hold_s, self._deenergised, self.command_timeout
+        times, values = [-math.inf], [tuple(self._current_command)]
+        pending = self._pending
+        n_due = 0
+        last = self._last_command_s
+        for t_cmd, cmd in pending:
             if t_cmd > t_end:
-                keep.append((t_cmd, cmd))
-                continue
-            if self.command_timeout and self._last_command_s is not None and t_cmd > self._last_command_s + hold:
-                times.append(self._last_command_s + hold)
+                break
+            n_due += 1
+            if timeout and last is not None and t_cmd > last + hold:
+                times.append(last + hold)
                 values.append(off)
             times.append(t_cmd)
             values.append(cmd)
-            self._last_command_s = t_cmd
-        if self.command_timeout and self._last_command_s is not None and self._last_command_s + hold <= t_end:
-            times.append(self._last_command_s + hold)
+            last = t_cmd
+        if timeout and last is not None and last + hold <= t_end:
+            times.append(last + hold)
             values.append(off)
-        self._pending = keep
+        self._last_command_s = last
+        del pending[:n_due]
         return np.array(times), np.array(values)
 
     def advance(self, t_end_s: float) -> None:
         """Integrate with the fixed step up to the last step boundary <= t_end_s."""
-        n_target = int(math.floor(t_end_s / self.step_s + 1e-9))
+        step = self.step_s
+        n_target = int(math.floor(t_end_s / step + 1e-9))
         n = n_target - self.steps
         if n <= 0:
             return
-        t0 = self.time_s
-        times, values = self._command_schedule(n_target * self.step_s)
+        times, values = self._command_schedule(n_target * step)
         rec = self.recorder
-        buffer = rec.reserve(n // rec.every + 1 if rec.every else 0)
-        rows, index = dyn.integrate(self.state, t0, n, self.step_s, *self._kernel_args(),
-                                    times, values, 0, buffer, rec.rows, rec.every, self.steps, self._imu, self._seat,
-                                    self._final)
+        every = rec.every
+        buffer = rec.reserve(n // every + 1 if every else 0)
+        rows, index = dyn.integrate(self.state, self.steps * step, n, step, self.params, self._kin,
+                                    self._damper_table, self._road, times, values, 0, buffer, rec.rows, every,
+                                    self.steps, self._final, self._work)
         rec.rows = rows
-        self._current_command = values[index].copy()
+        self._current_command = values[index]
         self.steps = n_target
         self._final_at_step = n_target
 
@@ -306,9 +337,7 @@ class VehiclePlant:
         return self._xdot, self._diag
 
     def total_energy(self) -> float:
-        args = self._kernel_args()
-        return float(dyn.energy(self.state, args[0], args[1], args[2], args[3], args[4], args[5],
-                                args[8], args[9], args[10], args[11], self.time_s))
+        return float(dyn.energy(self.state, self.params, self._kin, self._road, self.time_s))
 
     def true_sensors(self) -> dict[str, np.ndarray]:
         """Noise-free sensor values at the current state (SI units)."""
@@ -316,10 +345,8 @@ class VehiclePlant:
             xdot, diag = self.evaluate_now()
             self._final[:dyn.N_STATE] = xdot
             self._final[dyn.N_STATE:dyn.N_STATE + dyn.N_DIAG] = diag
-            x = self.state
-            dyn._specific_force(self._imu[0], self._imu[1], self._imu[2], diag[dyn.D_OX], diag[dyn.D_OY],
-                                diag[dyn.D_OZ], xdot[7], xdot[8], xdot[9], x[8], x[9], x[1], x[2],
-                                self.params[dyn.P_G], self._final, dyn.N_STATE + dyn.N_DIAG)
+            dyn.specific_force_at(self.params, dyn.P_IMU, self.state, xdot, diag, self._final,
+                                  dyn.N_STATE + dyn.N_DIAG)
             self._final_at_step = self.steps
         x = self.state
         f = self._final

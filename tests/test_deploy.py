@@ -5,9 +5,7 @@ import gzip
 import hashlib
 import io
 import json
-import logging
 import math
-import re
 import socket
 import uuid
 from pathlib import Path
@@ -86,7 +84,7 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
     return got
 
 
-def test_shadow_mode_sends_nothing_and_would_send_what_normal_mode_sends(config, caplog):
+def test_shadow_mode_sends_nothing_and_would_send_what_normal_mode_sends(config, tmp_path):
     frames = sensor_frames(2.0, gap=range(80, 90))  # a dropout: SAFE and back, not just ACTIVE
     normal_channel, shadow_channel = (f"deploy-{uuid.uuid4().hex}" for _ in range(2))
 
@@ -98,15 +96,15 @@ def test_shadow_mode_sends_nothing_and_would_send_what_normal_mode_sends(config,
         sent = [(m.arbitration_id, bytes(m.data)) for m in _drain(listener)]
 
     shadow = _runner(config, shadow_channel, listen_only=True)
-    with caplog.at_level(logging.DEBUG, logger="firmware_py.runner"), \
-            can.Bus(interface="virtual", channel=shadow_channel) as bus, \
+    shadow_path = canlog.shadow_log_path(tmp_path / "drive.log")     # as Runner.run opens it
+    shadow.shadow_log = canlog.open_can_log(shadow_path, config.logging)
+    with can.Bus(interface="virtual", channel=shadow_channel) as bus, \
             can.Bus(interface="virtual", channel=shadow_channel) as listener:
         shadow.bus = bus
         _drive(shadow, config, frames)
         assert _drain(listener) == []                  # nothing on the bus
-    pattern = re.compile(r"shadow: would send 0x([0-9A-F]{3}) ([0-9a-f]{16})")
-    would_send = [(int(m.group(1), 16), bytes.fromhex(m.group(2)))
-                  for rec in caplog.records if (m := pattern.search(rec.getMessage()))]
+    shadow.shadow_log.stop()
+    would_send = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(shadow_path))]
     assert len(sent) > 300 and {i for i, _ in sent} == {DAMPER_CMD, SUSP_STATUS}
     assert would_send == sent                          # the same decisions, byte for byte
     assert shadow.would_send == len(sent)
@@ -127,6 +125,10 @@ def test_listen_only_run_on_a_virtual_bus_never_transmits(config, tmp_path):
     assert r.core.stats.frames_out[DAMPER_CMD] > 10 and r.would_send > 20
     logged = {m.arbitration_id for m in can.LogReader(str(tmp_path / "shadow.log"))}
     assert not logged & sent_frame_ids()                # the main log holds no sent frame either
+    would = [m.arbitration_id for m in can.LogReader(str(canlog.shadow_log_path(tmp_path / "shadow.log")))]
+    assert len(would) == r.would_send and set(would) == sent_frame_ids()   # the shadow log has them
+    meta = json.loads(canlog.meta_path(tmp_path / "shadow.log").read_text())
+    assert meta["event"] == "startup" and meta["bus"]["channel"] == channel
 
 
 # ------------------------------------------------------------------------------------------
@@ -369,6 +371,7 @@ def test_unit_carries_the_service_contract(tmp_path):
     lines = set(text.splitlines())
     assert not service.PLACEHOLDER.search(text)
     for expected in ("Type=notify", "Restart=on-failure", "WatchdogSec=1s", "LimitRTPRIO=60",
+                     "KillSignal=SIGTERM",
                      "CPUAffinity=2 3", "BindsTo=sys-subsystem-net-devices-can1.device",
                      f"ExecStart=/opt/susp/venv/bin/python -m firmware_py run --config {user} "
                      "--log /var/log/susp/can.log --listen-only"):
@@ -386,3 +389,29 @@ def test_unit_carries_the_service_contract(tmp_path):
     with pytest.raises(ConfigError):                   # no unit pointing to nothing
         service.main(["install", "--config", str(tmp_path / "missing.toml"),
                       "--unit-dir", str(tmp_path / "other")])
+
+
+# ------------------------------------------------------------------------------------------
+# bus state polling
+# ------------------------------------------------------------------------------------------
+class _StateBus:
+    def __init__(self, state):
+        self.state = state
+
+
+def test_bus_state_error_is_a_bus_error_polled_at_a_low_rate(config):
+    r = _runner(config, f"deploy-{uuid.uuid4().hex}", listen_only=False)
+    trigger = FrameTrigger(r.core, PERIOD)
+    for t, frame_id, data in sensor_frames(1.0, t0=0.0):
+        trigger.feed(frame_id, data, t)
+    assert r.core.state.name == "ACTIVE"
+    r.bus = _StateBus(can.BusState.ACTIVE)
+    r.poll_bus_state(100.0)
+    assert r.bus_state_errors == 0
+    r.bus = _StateBus(can.BusState.ERROR)
+    r.poll_bus_state(100.0 + runner.BUS_STATE_POLL_S / 2)   # not yet due: not asked
+    assert r.bus_state_errors == 0
+    r.poll_bus_state(100.0 + runner.BUS_STATE_POLL_S)
+    assert r.bus_state_errors == 1 and sum(r.core.stats.bus_errors.values()) == 1
+    r.core.cycle(trigger.next_cycle_time)
+    assert r.core.state.name == "SAFE" and "bus state ERROR" in r.core.transitions[-1].cause

@@ -64,8 +64,13 @@ timestamps = st.one_of(
     st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf, 1e-300, 1e300]))
 
 
+# FrameTrigger runs every grid cycle up to a frame's timestamp (replay semantics); its property
+# uses finite timestamps of a plausible run, the absurd ones have their own tests below.
+trigger_timestamps = st.one_of(st.floats(-1.0, 5.0), st.sampled_from([0.0, -0.0, 1e-300]))
+
+
 @st.composite
-def valid_frames(draw):
+def valid_frames(draw, timestamps=timestamps):
     """A frame of a received ID, DBC-encoded with arbitrary in-range signals and E2E-protected with
     an arbitrary alive counter (so counter sequences repeat, skip and restart)."""
     fid = draw(st.sampled_from(RECEIVED))
@@ -87,7 +92,7 @@ def valid_frames(draw):
 
 
 @st.composite
-def raw_frames(draw):
+def raw_frames(draw, timestamps=timestamps):
     extended = draw(st.booleans())
     fid = draw(st.one_of(st.sampled_from(KNOWN),
                          st.integers(0, 0x1FFFFFFF if extended else 0x7FF)))
@@ -97,9 +102,14 @@ def raw_frames(draw):
 
 
 # A run of cycles long enough for a timeout (3) or a recovery debounce (50) now and then.
-steps = st.lists(st.one_of(valid_frames(), raw_frames(), st.just(("cycle",)),
-                           st.sampled_from([4, 12, 55]).map(lambda n: ("cycles", n))),
-                 min_size=1, max_size=25)
+def _steps(stamps):
+    return st.lists(st.one_of(valid_frames(stamps), raw_frames(stamps), st.just(("cycle",)),
+                              st.sampled_from([4, 12, 55]).map(lambda n: ("cycles", n))),
+                    min_size=1, max_size=25)
+
+
+steps = _steps(timestamps)
+trigger_steps = _steps(trigger_timestamps)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -186,9 +196,42 @@ def test_receive_path_direct(sequence):
 
 
 @FAST
-@given(steps)
+@given(trigger_steps)
 def test_receive_path_through_frame_trigger(sequence):
     run_trigger(sequence)
+
+
+class _CountingCore:
+    """Stands in for the core where only the trigger's arithmetic is under test."""
+    limit = 10_000
+
+    def __init__(self):
+        self.cycles = []
+        self.frames = 0
+
+    def cycle(self, t_s, *args, **kwargs):
+        self.cycles.append(t_s)
+        if len(self.cycles) > self.limit:
+            raise AssertionError(f"FrameTrigger ran more than {self.limit} cycles for one frame")
+        return []
+
+    def on_frame(self, *args, **kwargs):
+        self.frames += 1
+
+
+@pytest.mark.parametrize("first, later", [(math.nan, 0.5), (math.inf, 0.5), (-math.inf, 0.5),
+                                           (0.5, math.nan), (0.5, math.inf), (0.5, 1e300)])
+def test_frame_trigger_survives_non_finite_and_absurd_timestamps(first, later):
+    """A frame stamped NaN/inf (a corrupt log line, a broken driver clock) or 10^300 s must
+    neither raise out of FrameTrigger.feed nor make it run an unbounded number of cycles; the
+    frames after it are still handed over."""
+    core = _CountingCore()
+    trigger = FrameTrigger(core, P)
+    trigger.feed(0x110, bytes(8), first)
+    trigger.feed(0x110, bytes(8), later)
+    trigger.feed(0x110, bytes(8), 0.7)
+    assert core.frames == 3
+    assert all(math.isfinite(t) for t in core.cycles)
 
 
 @FAST
@@ -215,7 +258,7 @@ def test_receive_path_direct_slow(sequence):
 
 @pytest.mark.slow
 @SLOW
-@given(steps)
+@given(trigger_steps)
 def test_receive_path_through_frame_trigger_slow(sequence):
     run_trigger(sequence)
 
@@ -262,10 +305,12 @@ def check_config_value(path: tuple[str, ...], value) -> None:
     try:
         load_config(overrides=_override(path, value))
     except ConfigError as exc:
-        section = path[0]
-        # The key itself, one of its elements, or (cross-field checks) a key of the same section.
+        # The key itself or one of its elements; a cross-field check may report the other key of
+        # the constraint, of the same section, or must name the changed key in its message
+        # (cross-section checks: test_hardening.py).
+        same_section = exc.key.split(".")[0] == path[0]
         assert exc.key == key or exc.key.startswith(key + "[") or exc.key.startswith(key + ".") \
-            or exc.key.startswith(section + "."), (key, exc.key, str(exc))
+            or same_section or key in str(exc) or f"[{path[0]}]" in str(exc), (key, exc.key, str(exc))
         assert exc.key in str(exc) and repr(exc.value) in str(exc)
 
 

@@ -58,7 +58,7 @@ def test_kernel_roll_axis_frame_equals_the_rollaxis_module(setup):
     args = plant._kernel_args()
     M = np.zeros((3, 3))
     ra = np.zeros(5)
-    dyn._mass_matrix_at(travels, args[1], args[2], args[3], args[4], args[5], args[0], M, ra)
+    dyn._mass_matrix_at(travels, args[0], args[1], M, ra)
     np.testing.assert_allclose(ra[:3], frame.origin, atol=1e-6)
     assert ra[3] == pytest.approx(frame.inertia_xx, rel=1e-6)
     assert ra[4] == pytest.approx(frame.inertia_yy, rel=1e-6)

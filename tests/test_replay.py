@@ -433,7 +433,8 @@ _canonical_lines = st.builds(
     st.sampled_from(["", " R", " T", " r", " t"]), st.sampled_from(["\n", "\r\n", ""]))
 # everything else a line may contain: what python-can accepts or refuses must not change
 _odd_lines = st.one_of(
-    st.text(st.sampled_from(list(_HEX + "()#.Rr Tt\t\x1c\xa0x-+e_") + ["vcan0"]), max_size=40),
+    st.lists(st.sampled_from(list(_HEX + "()#.Rr Tt\t\x1c\xa0x-+e_") + ["vcan0", "(1.5)"]),
+             max_size=30).map("".join),
     _canonical_lines.map(lambda s: s.replace(" ", "  ", 1)),
     _canonical_lines.map(lambda s: " " + s),
     _canonical_lines.map(lambda s: s.replace("#", "##1", 1)),
@@ -458,6 +459,7 @@ def test_candump_reader_equals_python_can_line_by_line(tmp_path_factory, line):
         assert report.malformed_count == 0 and len(got) == 1 and _same_message(got[0], expected)
         # and the replay's records carry the same frame
         (record,) = list(rp._records(path, rp.ReadReport()))  # noqa: SLF001
-        assert record == (expected.timestamp, expected.arbitration_id, bytes(expected.data) if
-                          record[2].__class__ is bytes else expected.data, expected.is_extended_id,
-                          expected.is_error_frame, expected.is_remote_frame)
+        assert record[:2] + record[3:] == (expected.timestamp, expected.arbitration_id,
+                                           expected.is_extended_id, expected.is_error_frame,
+                                           expected.is_remote_frame)
+        assert bytes(record[2]) == bytes(expected.data)

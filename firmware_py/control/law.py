@@ -19,9 +19,18 @@ Per cycle:
      runs on the design frame and ``kinematics_ok`` is False.
 4. Allocation (``allocation``): four conditions, guarded 4x4 inverse; one corner lost: weighted
    least squares over the three remaining corners.
-5. Realisation (``semiactive``): c = −F / v_rel clipped to [c_min, c_max] with the smooth blend
-   to c_min near v_rel = 0, wheel -> damper side with the instantaneous motion ratio, inverse
-   damper map, slew limit (``damper.current_slew_A_per_s`` > 0).
+5. Ground-hook blend (optional, ``controller.groundhook_zeta`` > 0; THEORY §10): each corner's
+   force on the body gets + ζ_g C_w ż1, the reaction of a damper C_w ζ_g between the wheel and
+   the ground (C_w = 2 √((k + k_t) m_w), the wheel-hop critical damping). The wheel velocity is
+   ż1 = ż2 − v_rel with the body corner velocity ż2 = ż − x_i θ̇ + y_i φ̇ (CG values, design
+   arms), passed through the strut-velocity filter's lag w_s / (s + w_s) so that both terms of
+   the difference carry the same delay (v_rel comes from the band-limited derivative w_s s /
+   (s + w_s) of the deflection).
+6. Realisation (``semiactive``): c = −F / v_rel clipped to [c_min, c_max] (capped above a
+   degressive knee if configured) with the smooth blend to c_min near v_rel = 0; optional
+   first-order low-pass on c (``controller.coefficient_filter_hz``); wheel -> damper side with
+   the instantaneous motion ratio, inverse damper map, slew limit
+   (``damper.current_slew_A_per_s`` > 0).
 
 The returned ``ControlOutput`` is owned by the law and overwritten in place by the next call
 (no per-cycle allocation); use ``ControlOutput.copy()`` to keep one.
@@ -31,6 +40,7 @@ from __future__ import annotations
 from firmware_py.config import Config
 from firmware_py.control import skyhook
 from firmware_py.control.allocation import ForceAllocator
+from firmware_py.control.filters import FirstOrderFilter
 from firmware_py.control.estimator import (NO_CORNER_LOST, SEVERAL_CORNERS_LOST, BodyStateEstimator,
                                            StrutVelocityEstimator, lost_corner_index)
 from firmware_py.control.semiactive import SemiActiveRealiser, slew_limit
@@ -113,7 +123,20 @@ class ControlLaw:
 
         self.allocator = ForceAllocator(self.design_arm_x, self.design_arm_y, ctl.roll_couple_split_front,
                                         ctl.allocation_condition_max, ctl.degraded_warp_weight)
-        self.realiser = SemiActiveRealiser(self.damper, ctl.v_eps_m_per_s)
+        self.realiser = SemiActiveRealiser(self.damper, ctl.v_eps_m_per_s, ctl.degressive_knee_m_per_s)
+        # Ground-hook: per-corner wheel-hop critical damping 2 sqrt((k + k_t) m_w) times zeta_g.
+        kt = susp.tire_stiffness_N_per_m
+        wheel_hop_front = skyhook.critical_wheel(susp.spring_rate_wheel_front_N_per_m, kt, veh.mass_wheel_front_kg)
+        wheel_hop_rear = skyhook.critical_wheel(susp.spring_rate_wheel_rear_N_per_m, kt, veh.mass_wheel_rear_kg)
+        self.groundhook_gain = tuple(ctl.groundhook_zeta * c for c in
+                                     (wheel_hop_front, wheel_hop_front, wheel_hop_rear, wheel_hop_rear))
+        self.groundhook = ctl.groundhook_zeta > 0.0
+        self._corner_velocity_lag = tuple(FirstOrderFilter.low_pass(ctl.strut_velocity_filter_hz, self.period_s)
+                                          for _ in range(4))
+        self.wheel_velocity_m_per_s = [0.0, 0.0, 0.0, 0.0]
+        self.coefficient_filtered = ctl.coefficient_filter_hz > 0.0
+        self._coefficient_lp = tuple(FirstOrderFilter.low_pass(ctl.coefficient_filter_hz, self.period_s)
+                                     for _ in range(4)) if self.coefficient_filtered else ()
         self.body = BodyStateEstimator(
             gravity=veh.gravity_m_per_s2, imu_position_m=veh.imu_position_m,
             design_arm_x=self.design_arm_x, design_arm_y=self.design_arm_y, period_s=self.period_s,
@@ -137,6 +160,8 @@ class ControlLaw:
         """Forget all filter state: the next sample initialises the filters (no start-up kick)."""
         self.body.reset()
         self.struts.reset()
+        for f in self._corner_velocity_lag + self._coefficient_lp:
+            f.reset()
         self._have_previous = False
         self._lost = NO_CORNER_LOST
 
@@ -145,6 +170,8 @@ class ControlLaw:
         something else). ``applied_currents_A`` is what the dampers were commanded instead
         (default: the fail-safe current); the slew limit continues from it."""
         self._estimate(inputs)
+        for f in self._coefficient_lp:
+            f.reset()   # the dampers ran on another command: the next active sample starts afresh
         previous = self._previous_current
         for j in range(4):
             previous[j] = self.fail_safe_current_A if applied_currents_A is None else applied_currents_A[j]
@@ -157,7 +184,14 @@ class ControlLaw:
         lk = self.rc_map.lookup(held[0], held[1], held[2], held[3], out=self.lookup_result)
         self._lost = lost = lost_corner_index(inputs.strut_valid)
         self.body.update(inputs.accel_m_per_s2, inputs.rate_rad_per_s, lk.wheel_travel_m, lost)
-        struts.relative_velocity(lk.motion_ratio, self.output.v_rel_m_per_s)
+        v_rel = self.output.v_rel_m_per_s
+        struts.relative_velocity(lk.motion_ratio, v_rel)
+        if self.groundhook:
+            body = self.body
+            zdot, p, q = body.heave_velocity, body.roll_rate, body.pitch_rate
+            arm_x, arm_y, lag, wheel = self.design_arm_x, self.design_arm_y, self._corner_velocity_lag, self.wheel_velocity_m_per_s
+            for j in range(4):
+                wheel[j] = lag[j].update(zdot - arm_x[j] * q + arm_y[j] * p) - v_rel[j]
 
     # ------------------------------------------------------------------------------------------
     def step(self, inputs: SupervisedInputs, mode: ControlMode) -> ControlOutput:
@@ -211,21 +245,33 @@ class ControlLaw:
             out.allocation_fallback = False
         out.allocation_condition = allocator.condition
 
+        if self.groundhook:
+            gain, wheel = self.groundhook_gain, self.wheel_velocity_m_per_s
+            for j in range(4):
+                forces[j] += gain[j] * wheel[j]
+
         realiser = self.realiser
         v_rel, ratio = out.v_rel_m_per_s, lk.motion_ratio
         coefficient, currents = out.coefficient_wheel, out.currents_A
+        smooth = self._coefficient_lp
         for j in range(4):
             if j == lost:
                 coefficient[j] = self.fail_safe_coefficient_wheel
                 currents[j] = self.fail_safe_current_A
+                if smooth:
+                    smooth[j].reset()
             else:
                 c = realiser.coefficient_for_force(forces[j], v_rel[j])
+                if smooth:
+                    c = smooth[j].update(c)
                 coefficient[j] = c
                 currents[j] = realiser.current_for_coefficient(c, ratio[j])
         self._apply_slew(currents)
         return out
 
     def _fail_safe_output(self, out: ControlOutput) -> ControlOutput:
+        for f in self._coefficient_lp:
+            f.reset()
         for j in range(4):
             out.currents_A[j] = self.fail_safe_current_A
             out.coefficient_wheel[j] = self.fail_safe_coefficient_wheel

@@ -15,6 +15,15 @@ inside the band ``|v_rel| < v_eps``:
 ``v_rel`` through zero: both sides of a zero crossing tend to ``c_min``, and a step that moves
 ``v_rel`` by δ across zero changes the command by at most (c_max − c_min) β(δ / v_eps).
 
+Degressive range (optional, THEORY §10: [T] proposes a degressive semi-active range): with a knee
+``v_k > 0`` the commanded coefficient is capped at
+
+    c_cap(|v_rel|) = c_min + (c_max − c_min) min(1, v_k / |v_rel|)
+
+so the largest force the controller asks for is (c_max − c_min) v_k + c_min |v_rel|: linear up to
+the knee, slope c_min beyond it, like a passive damper's blow-off. Impacts at high damper speed
+(wheel hop, sharp bumps) are then not met with c_max. ``v_k = 0`` is the full linear range.
+
 Wheel side to damper side: ``c_damper = c_wheel / MR²`` with the instantaneous motion ratio from
 the kinematic map; the damper characteristic's inverse gives the current, clamped to the damper's
 current range (which also covers an instantaneous MR that makes the nominal wheel-side range
@@ -26,17 +35,28 @@ from firmware_py.damper import DamperCharacteristic
 
 
 class SemiActiveRealiser:
-    __slots__ = ("damper", "c_min", "c_max", "v_eps", "_inv_v_eps", "_c_span")
+    __slots__ = ("damper", "c_min", "c_max", "v_eps", "_inv_v_eps", "_c_span", "degressive_knee", "_span_force")
 
-    def __init__(self, damper: DamperCharacteristic, v_eps_m_per_s: float):
+    def __init__(self, damper: DamperCharacteristic, v_eps_m_per_s: float, degressive_knee_m_per_s: float = 0.0):
         if not v_eps_m_per_s > 0.0:
             raise ValueError(f"v_eps must be positive, got {v_eps_m_per_s}")
+        if degressive_knee_m_per_s < 0.0:
+            raise ValueError(f"the degressive knee must be >= 0, got {degressive_knee_m_per_s}")
         self.damper = damper
         self.c_min = damper.c_min_wheel
         self.c_max = damper.c_max_wheel
         self.v_eps = float(v_eps_m_per_s)
         self._inv_v_eps = 1.0 / self.v_eps
         self._c_span = self.c_max - self.c_min
+        self.degressive_knee = float(degressive_knee_m_per_s)
+        self._span_force = self._c_span * self.degressive_knee
+
+    def coefficient_cap(self, v_rel: float) -> float:
+        """Largest coefficient commanded at this v_rel (c_max without a degressive knee)."""
+        speed = abs(v_rel)
+        if speed <= self.degressive_knee or self.degressive_knee == 0.0:
+            return self.c_max
+        return self.c_min + self._span_force / speed
 
     def blend_weight(self, v_rel: float) -> float:
         u = abs(v_rel) * self._inv_v_eps
@@ -54,6 +74,13 @@ class SemiActiveRealiser:
             return c_min
         if c > self.c_max:
             c = self.c_max
+        knee = self.degressive_knee
+        if knee > 0.0:
+            speed = v_rel if v_rel > 0.0 else -v_rel
+            if speed > knee:
+                cap = self.c_min + self._span_force / speed
+                if c > cap:
+                    c = cap
         u = abs(v_rel) * self._inv_v_eps
         if u >= 1.0:
             return c

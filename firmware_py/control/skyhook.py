@@ -23,6 +23,12 @@ def series_rate(spring_N_per_m: float, tire_N_per_m: float) -> float:
     return spring_N_per_m * tire_N_per_m / (spring_N_per_m + tire_N_per_m)
 
 
+def critical_wheel(spring_N_per_m: float, tire_N_per_m: float, wheel_mass_kg: float) -> float:
+    """Critical damping of one wheel's hop mode against spring and tire (body held still):
+    2 √((k + k_t) m_w)."""
+    return 2.0 * math.sqrt((spring_N_per_m + tire_N_per_m) * wheel_mass_kg)
+
+
 def critical_heave(corner_rates, mass_kg: float) -> float:
     return 2.0 * math.sqrt((corner_rates[0] + corner_rates[1] + corner_rates[2] + corner_rates[3]) * mass_kg)
 
