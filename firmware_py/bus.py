@@ -84,14 +84,31 @@ def bus_socket(bus: can.BusABC) -> socket.socket | None:
     return sock if isinstance(sock, socket.socket) else None
 
 
+# linux/in.h: with the default IP_MULTICAST_ALL=1 a socket bound to the wildcard address (as
+# python-can's udp_multicast is) receives every group joined on the host at that port, so two
+# concurrent HIL runs on different groups would hear each other.
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+
+
+def _own_multicast_group_only(sock: socket.socket) -> None:
+    try:
+        if sock.family == socket.AF_INET:
+            sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+    except OSError as exc:
+        log.warning("cannot restrict the multicast socket to its own group: %s", exc)
+
+
 def set_receive_buffer(bus: can.BusABC, nbytes: int) -> tuple[int | None, str | None]:
     """Asks for ``nbytes`` of receive buffer: SO_RCVBUFFORCE (beyond rmem_max, needs
     CAP_NET_ADMIN), then SO_RCVBUF (capped by net.core.rmem_max). Returns (granted bytes as the
-    kernel reports them, warning or None)."""
-    if nbytes <= 0:
-        return None, None
+    kernel reports them, warning or None). A udp_multicast socket is also restricted to its own
+    group."""
     sock = bus_socket(bus)
     if sock is None:
+        return None, None
+    if sock.family in (socket.AF_INET, socket.AF_INET6):
+        _own_multicast_group_only(sock)
+    if nbytes <= 0:
         return None, None
     warning = None
     try:

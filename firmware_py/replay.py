@@ -7,7 +7,8 @@ made (or would make) on the same frames. Frames the controller sends itself (DAM
 SUSP_STATUS) that a recorded log contains are not inputs: they are counted and skipped.
 
 OUT receives what the controller sends (DAMPER_CMD then SUSP_STATUS each cycle, E2E-protected),
-stamped with the cycle's log time, written by python-can's writer for OUT's extension. The output
+stamped with the cycle's log time, written by python-can's writer for OUT's extension (for
+``.log`` its candump writer with a fast per-frame entry that writes the same bytes). The output
 is byte-identical across runs for the same IN and configuration: the only wall-clock value
 python-can writes (the ASC ``date`` header) is replaced by the log's first cycle time.
 
@@ -416,12 +417,28 @@ class DeterministicASCWriter(can.ASCWriter):
         super().log_event(message, timestamp)
 
 
+class CandumpFrameWriter(can.CanutilsLogWriter):
+    """python-can's candump writer with one more entry point for the replay's own frames:
+    ``write_frame(t, id, data)`` writes exactly the line ``on_message_received`` writes for a
+    standard data frame without channel, sent (is_rx False), but without a can.Message and its
+    attribute traffic per frame (tests/test_replay.py checks the bytes against python-can)."""
+
+    def write_frame(self, timestamp: float, frame_id: int, data: bytes) -> None:
+        if self.last_timestamp is None:
+            self.last_timestamp = timestamp or 0.0
+        if timestamp < self.last_timestamp:
+            timestamp = self.last_timestamp
+        self.file.write(f"({timestamp:f}) {self.channel} {frame_id:03X}#{data.hex().upper()} T\n")
+
+
 def open_writer(path: str | os.PathLike, start_timestamp: float, **kwargs: Any) -> can.Listener:
     """python-can's writer for the suffix of ``path``; ASC gets the deterministic header."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if _format_suffix(path) == ".asc" and path.suffix.lower() == ".asc":
         return DeterministicASCWriter(str(path), start_timestamp, **kwargs)
+    if path.suffix.lower() == ".log" and not kwargs:
+        return CandumpFrameWriter(str(path))
     return can.Logger(str(path), **kwargs)
 
 
@@ -495,6 +512,7 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
     feed = trigger.feed
     bar = _progress_bar(in_path, progress)
     writer = None
+    candump = None
     reuse = False
     out_msg = None
     make_message = can.Message
@@ -537,9 +555,13 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
                 reuse = _format_suffix(Path(out_path)) in SERIALISING_WRITERS
                 out_msg = make_message(arbitration_id=0, is_extended_id=False, is_rx=False,
                                        check=False)
+                candump = writer if isinstance(writer, CandumpFrameWriter) else None
             for t_cycle, frames in cycles:
                 flag_cycles[int(core.faults)] += 1
-                if writer is not None:
+                if candump is not None:
+                    for frame_id, data in frames:
+                        candump.write_frame(t_cycle, frame_id, data)
+                elif writer is not None:
                     for frame_id, data in frames:
                         if reuse:
                             out_msg.timestamp = t_cycle

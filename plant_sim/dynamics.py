@@ -258,10 +258,12 @@ def _axle_rc(cw, il, ir, bw, axle, tangents):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _ra_mass(P, bw):
+def _ra_mass(P, bw, cw, tangents):
     """Body mass matrix (z, phi, theta) of the roll-axis model for the two roll centres in bw;
     into bw[B_M:] (packed 00 01 02 11 12 22) and bw[B_RA:] (o_x, o_y, o_z, I_RA,xx, I_RA,yy).
-    The RA frame is that of firmware_py.kinematics.rollaxis.roll_axis_frame."""
+    The RA frame is that of firmware_py.kinematics.rollaxis.roll_axis_frame. With ``tangents``,
+    also dM/dw_i into cw[i, C_DM:] (packed, dM00 = 0): the directional derivative along corner
+    i's roll-centre tangent cw[i, C_DRC:] (only its own axle's roll centre moves)."""
     xf, yf, zf = bw[B_RC], bw[B_RC + 1], bw[B_RC + 2]
     xr, yr, zr = bw[B_RC + 3], bw[B_RC + 4], bw[B_RC + 5]
     dx, dy = xf - xr, yf - yr
@@ -289,59 +291,41 @@ def _ra_mass(P, bw):
     bw[B_M + 4] = m * u1 * u2 + i_ra_xx * a1 * a2 + i_ra_yy * b1 * b2
     bw[B_M + 5] = m * u2 * u2 + i_ra_xx * a2 * a2 + i_ra_yy * b2 * b2
     bw[B_RA], bw[B_RA + 1], bw[B_RA + 2], bw[B_RA + 3], bw[B_RA + 4] = ox, oy, oz, i_ra_xx, i_ra_yy
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _ra_mass_tangent(P, bw, cw, i):
-    """dM/dw_i of ``_ra_mass`` into cw[i, C_DM:] (packed, dM00 = 0): the directional derivative
-    along corner i's roll-centre tangent cw[i, C_DRC:] (only its own axle's roll centre moves)."""
-    xf, yf, zf = bw[B_RC], bw[B_RC + 1], bw[B_RC + 2]
-    xr, yr, zr = bw[B_RC + 3], bw[B_RC + 4], bw[B_RC + 5]
-    txf = tyf = tzf = txr = tyr = tzr = 0.0
-    if i < 2:
-        txf, tyf, tzf = cw[i, C_DRC], cw[i, C_DRC + 1], cw[i, C_DRC + 2]
-    else:
-        txr, tyr, tzr = cw[i, C_DRC], cw[i, C_DRC + 1], cw[i, C_DRC + 2]
-    dx, dy = xf - xr, yf - yr
-    tdx, tdy = txf - txr, tyf - tyr
-    length = math.sqrt(dx * dx + dy * dy)
-    tlength = (dx * tdx + dy * tdy) / length
-    exx, exy = dx / length, dy / length
-    texx, texy = (tdx - exx * tlength) / length, (tdy - exy * tlength) / length
-    s = -(xr * exx + yr * exy)
-    ts = -(txr * exx + xr * texx + tyr * exy + yr * texy)
-    ox, oy = xr + s * exx, yr + s * exy
-    tox, toy = txr + ts * exx + s * texx, tyr + ts * exy + s * texy
-    sl = s / length
-    tsl = (ts - sl * tlength) / length
-    oz = zr + (zf - zr) * sl
-    toz = tzr + (tzf - tzr) * sl + (zf - zr) * tsl
-    eyx, eyy = -exy, exx
-    teyx, teyy = -texy, texx
-    cg_x = -(ox * exx + oy * exy)
-    cg_y = -(ox * eyx + oy * eyy)
-    cg_z = -oz
-    tcg_x = -(tox * exx + ox * texx + toy * exy + oy * texy)
-    tcg_y = -(tox * eyx + ox * teyx + toy * eyy + oy * teyy)
-    tcg_z = -toz
-    m = P[P_MASS]
-    ixx, iyy = P[P_IXX], P[P_IYY]
-    i_xx = exx * exx * ixx + exy * exy * iyy + m * (cg_y * cg_y + cg_z * cg_z)
-    i_yy = eyx * eyx * ixx + eyy * eyy * iyy + m * (cg_x * cg_x + cg_z * cg_z)
-    ti_xx = 2.0 * (exx * texx * ixx + exy * texy * iyy + m * (cg_y * tcg_y + cg_z * tcg_z))
-    ti_yy = 2.0 * (eyx * teyx * ixx + eyy * teyy * iyy + m * (cg_x * tcg_x + cg_z * tcg_z))
-    u1, u2, tu1, tu2 = oy, -ox, toy, -tox
-    a1, a2, ta1, ta2 = exx, exy, texx, texy
-    b1, b2, tb1, tb2 = eyx, eyy, teyx, teyy
-    cw[i, C_DM] = 0.0
-    cw[i, C_DM + 1] = m * tu1
-    cw[i, C_DM + 2] = m * tu2
-    cw[i, C_DM + 3] = (2.0 * m * u1 * tu1 + ti_xx * a1 * a1 + 2.0 * i_xx * a1 * ta1
-                       + ti_yy * b1 * b1 + 2.0 * i_yy * b1 * tb1)
-    cw[i, C_DM + 4] = (m * (tu1 * u2 + u1 * tu2) + ti_xx * a1 * a2 + i_xx * (ta1 * a2 + a1 * ta2)
-                       + ti_yy * b1 * b2 + i_yy * (tb1 * b2 + b1 * tb2))
-    cw[i, C_DM + 5] = (2.0 * m * u2 * tu2 + ti_xx * a2 * a2 + 2.0 * i_xx * a2 * ta2
-                       + ti_yy * b2 * b2 + 2.0 * i_yy * b2 * tb2)
+    if not tangents:
+        return
+    inv_length = 1.0 / length
+    sl = s * inv_length
+    for i in range(4):
+        txf = tyf = tzf = txr = tyr = tzr = 0.0
+        if i < 2:
+            txf, tyf, tzf = cw[i, C_DRC], cw[i, C_DRC + 1], cw[i, C_DRC + 2]
+        else:
+            txr, tyr, tzr = cw[i, C_DRC], cw[i, C_DRC + 1], cw[i, C_DRC + 2]
+        tdx, tdy = txf - txr, tyf - tyr
+        tlength = (dx * tdx + dy * tdy) * inv_length
+        texx, texy = (tdx - exx * tlength) * inv_length, (tdy - exy * tlength) * inv_length
+        ts = -(txr * exx + xr * texx + tyr * exy + yr * texy)
+        tox, toy = txr + ts * exx + s * texx, tyr + ts * exy + s * texy
+        tsl = (ts - sl * tlength) * inv_length
+        toz = tzr + (tzf - tzr) * sl + (zf - zr) * tsl
+        teyx, teyy = -texy, texx
+        tcg_x = -(tox * exx + ox * texx + toy * exy + oy * texy)
+        tcg_y = -(tox * eyx + ox * teyx + toy * eyy + oy * teyy)
+        tcg_z = -toz
+        ti_xx = 2.0 * (exx * texx * ixx + exy * texy * iyy + m * (cg_y * tcg_y + cg_z * tcg_z))
+        ti_yy = 2.0 * (eyx * teyx * ixx + eyy * teyy * iyy + m * (cg_x * tcg_x + cg_z * tcg_z))
+        tu1, tu2 = toy, -tox
+        ta1, ta2 = texx, texy
+        tb1, tb2 = teyx, teyy
+        cw[i, C_DM] = 0.0
+        cw[i, C_DM + 1] = m * tu1
+        cw[i, C_DM + 2] = m * tu2
+        cw[i, C_DM + 3] = (2.0 * m * u1 * tu1 + ti_xx * a1 * a1 + 2.0 * i_ra_xx * a1 * ta1
+                           + ti_yy * b1 * b1 + 2.0 * i_ra_yy * b1 * tb1)
+        cw[i, C_DM + 4] = (m * (tu1 * u2 + u1 * tu2) + ti_xx * a1 * a2 + i_ra_xx * (ta1 * a2 + a1 * ta2)
+                           + ti_yy * b1 * b2 + i_ra_yy * (tb1 * b2 + b1 * tb2))
+        cw[i, C_DM + 5] = (2.0 * m * u2 * tu2 + ti_xx * a2 * a2 + 2.0 * i_ra_xx * a2 * ta2
+                           + ti_yy * b2 * b2 + 2.0 * i_ra_yy * b2 * tb2)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -350,10 +334,7 @@ def _body_mass(P, cw, bw, tangents):
     corners' current values."""
     _axle_rc(cw, 0, 1, bw, 0, tangents)
     _axle_rc(cw, 2, 3, bw, 1, tangents)
-    _ra_mass(P, bw)
-    if tangents:
-        for i in range(4):
-            _ra_mass_tangent(P, bw, cw, i)
+    _ra_mass(P, bw, cw, tangents)
 
 
 @njit(cache=True, error_model="numpy")

@@ -53,8 +53,10 @@ class DegressivePassiveDamper:
 
     With MR0 = 0.69 (damper side = wheel side / MR0^2, C_cr/MR0^2 = 62.7 kN s/m): bump 21.9 /
     11.0 kN s/m, rebound 53.3 / 21.3 kN s/m; force at 1 m/s damper speed: bump 12.6 kN, rebound
-    27.7 kN, inside the semi-active range's 13.2 ... 39.5 kN at that speed except for the softer
-    bump blow-off. ``python -m hil`` plots it against the semi-active range (F-v plot)."""
+    27.7 kN, inside the semi-active range's 13.2 ... 39.5 kN at that speed; outside the range are
+    the softer bump blow-off (0.175 < 0.21 C_cr) and the firmer low-speed rebound (0.85 > 0.63
+    C_cr, below 0.35 m/s). ``python -m hil compare|demo`` plots it against the semi-active range
+    (damper_force_velocity.png)."""
     bump_low_Ns_per_m: float
     bump_high_Ns_per_m: float
     rebound_low_Ns_per_m: float

@@ -463,3 +463,20 @@ def test_candump_reader_equals_python_can_line_by_line(tmp_path_factory, line):
                                            expected.is_extended_id, expected.is_error_frame,
                                            expected.is_remote_frame)
         assert bytes(record[2]) == bytes(expected.data)
+
+
+def test_candump_output_is_byte_identical_to_python_cans_writer(tmp_path, config, small_log):
+    """The replay's candump writer (no can.Message per frame) against can.Logger writing the
+    same frames as can.Message objects."""
+    out = tmp_path / "fast.log"
+    result = rp.replay(small_log, out, config)
+    assert result.frames_written > 100
+    reference = tmp_path / "reference.log"
+    writer = can.Logger(str(reference))
+    for msg in can.LogReader(str(out)):
+        writer.on_message_received(can.Message(timestamp=msg.timestamp,
+                                               arbitration_id=msg.arbitration_id,
+                                               data=msg.data, is_extended_id=False, is_rx=False))
+    writer.stop()
+    assert out.read_bytes() == reference.read_bytes()
+    assert isinstance(rp.open_writer(tmp_path / "x.log", 0.0), rp.CandumpFrameWriter)
