@@ -27,10 +27,12 @@ CycleResult = tuple[float, list[tuple[int, bytes]]]
 # beyond ~9e13 s, k * period no longer resolves one period in a double). NaN, inf and absurd
 # values (a corrupt log line, a broken driver clock) are handed to the core but move no cycle.
 GRID_TIME_LIMIT_S = 1e12
-# A frame this far beyond the next due cycle is a clock discontinuity (merged logs, a clock
-# step), not silence to be filled with cycles: the grid restarts after it as after the first
-# frame, and the jump is counted. The inputs' deadlines still see the gap at the next cycle.
-CLOCK_JUMP_S = 60.0
+# A frame this far beyond the next due cycle is a clock discontinuity (a clock step, a corrupt
+# timestamp), not silence to be filled with cycles (an hour is 360 000 cycles, a minute of CPU):
+# the grid restarts after it as after the first frame, and the jump is counted. The inputs'
+# deadlines still see the gap at the next cycle. Any real pause shorter than this is replayed
+# cycle by cycle, as the live controller ran it.
+CLOCK_JUMP_S = 3600.0
 
 
 def _first_grid_index_after(t_s: float, period_s: float) -> int:

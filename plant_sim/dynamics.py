@@ -30,6 +30,15 @@ delivered current, the shared DamperCharacteristic table), linear, or the degres
 damper. Actuator: current_delivered'' = wn^2 (I_cmd - I) - 2 wn I'  (zeta = 1).
 
 State x (22): q (7), qdot (7), delivered current (4), its rate (4).
+
+Speed (about 3 us per RK4 step): the integration loop and the evaluation are compiled without
+numba's reference-counting runtime (``_nrt=False``: no allocation, no atomic refcount per array
+view or call; the caller passes the scratch, ``new_work``), the helpers of one evaluation are
+inlined into it, the four corners' Newton iterations are interleaved (independent dependency
+chains), one grid search serves every tabulated quantity of a corner (kin[axle, interval, :]
+holds them contiguously) and the road is evaluated once per instant (stages 2 and 3 share it).
+No approximation: a trajectory agrees with the previous kernel (central-difference dM/dw) to
+rounding level.
 """
 from __future__ import annotations
 

@@ -33,6 +33,14 @@ ZETA_PASSIVE_HANDLING = 0.7
 FRAME_SPACING_S = 0.25e-3
 SENSOR_PERIOD_S = 0.01
 MODE_REQ_EVERY = 10
+# The measured sensor frames and their signals, in ``VehiclePlant._true_sensor_vector`` order.
+SENSOR_FRAMES = (
+    ("STRUT_POS", tuple(f"StrutDefl_{c.upper()}" for c in CORNERS)),
+    ("IMU_ACCEL", ("AccelX", "AccelY", "AccelZ")),
+    ("IMU_RATE", ("RollRate", "PitchRate", "YawRate")),
+)
+SENSOR_FRAME_STARTS = (0, 4, 7)
+N_SENSOR_VALUES = 10
 
 
 @dataclass(frozen=True)
@@ -241,6 +249,7 @@ class VehiclePlant:
         self.state[14:18] = d.deenergised_current_A
         self.steps = 0
         self._current_command = np.full(4, d.deenergised_current_A)
+        self._current_command_values = (float(d.deenergised_current_A),) * 4
         self._deenergised = (float(d.deenergised_current_A),) * 4
         self._hold_s = float(d.command_hold_s)
         self._pending: list[tuple[float, tuple[float, float, float, float]]] = []
@@ -256,7 +265,7 @@ class VehiclePlant:
         self._encoder = FrameEncoder()
         self._decoder = FrameDecoder()
         self._e2e = E2EReceiver()
-        self._ranges: dict[str, dict[str, tuple[float, float]]] = {}
+        self._sensor_constants = None
         self.stats = {"damper_cmd_accepted": 0, "damper_cmd_discarded": 0, "frames_sent": 0}
         seq = np.random.SeedSequence(self.seed)
         self._noise = np.random.default_rng(seq.spawn(1)[0])
@@ -280,7 +289,10 @@ class VehiclePlant:
         the first integration step at or after t_s, through the actuator dynamics. Without a new
         command for ``damper.command_hold_s`` the drivers de-energise."""
         lo, hi = self._current_min_A, self._current_max_A
-        item = (float(t_s), tuple(min(max(float(c), lo), hi) for c in currents_A))
+        a, b, c, d = cmd = tuple(map(float, currents_A))
+        if not (lo <= a <= hi and lo <= b <= hi and lo <= c <= hi and lo <= d <= hi):
+            cmd = tuple(min(max(i, lo), hi) for i in cmd)   # (NaN stays NaN, as with np.clip)
+        item = (float(t_s), cmd)
         pending = self._pending
         # Commands normally arrive in time order; equal times keep their arrival order.
         if pending and pending[-1][0] > item[0]:
@@ -288,10 +300,11 @@ class VehiclePlant:
         else:
             pending.append(item)
 
-    def _command_schedule(self, t_end: float) -> tuple[np.ndarray, np.ndarray]:
-        """Command switching times within [now, t_end] including the driver's hold timeout."""
+    def _command_schedule(self, t_end: float) -> tuple[np.ndarray, np.ndarray, list]:
+        """Command switching times within [now, t_end] including the driver's hold timeout, the
+        currents from each (array) and the same currents as tuples."""
         hold, off, timeout = self._hold_s, self._deenergised, self.command_timeout
-        times, values = [-math.inf], [tuple(self._current_command)]
+        times, values = [-math.inf], [self._current_command_values]
         pending = self._pending
         n_due = 0
         last = self._last_command_s
@@ -310,7 +323,7 @@ class VehiclePlant:
             values.append(off)
         self._last_command_s = last
         del pending[:n_due]
-        return np.array(times), np.array(values)
+        return np.array(times), np.array(values), values
 
     def advance(self, t_end_s: float) -> None:
         """Integrate with the fixed step up to the last step boundary <= t_end_s."""
@@ -319,7 +332,7 @@ class VehiclePlant:
         n = n_target - self.steps
         if n <= 0:
             return
-        times, values = self._command_schedule(n_target * step)
+        times, values, value_tuples = self._command_schedule(n_target * step)
         rec = self.recorder
         every = rec.every
         buffer = rec.reserve(n // every + 1 if every else 0)
@@ -328,6 +341,7 @@ class VehiclePlant:
                                     self.steps, self._final, self._work)
         rec.rows = rows
         self._current_command = values[index]
+        self._current_command_values = value_tuples[index]
         self.steps = n_target
         self._final_at_step = n_target
 
@@ -341,8 +355,9 @@ class VehiclePlant:
     def total_energy(self) -> float:
         return float(dyn.energy(self.state, self.params, self._kin, self._road, self.time_s))
 
-    def true_sensors(self) -> dict[str, np.ndarray]:
-        """Noise-free sensor values at the current state (SI units)."""
+    def _true_sensor_vector(self) -> np.ndarray:
+        """Noise-free sensor values at the current state: strut deflections (4, m), specific
+        force at the IMU (3, m/s²), body rates (3, rad/s)."""
         if self._final_at_step != self.steps:
             xdot, diag = self.evaluate_now()
             self._final[:dyn.N_STATE] = xdot
@@ -352,54 +367,59 @@ class VehiclePlant:
             self._final_at_step = self.steps
         x = self.state
         f = self._final
-        defl = f[dyn.N_STATE + dyn.D_DEFL:dyn.N_STATE + dyn.D_DEFL + 4].copy()
-        sf = f[dyn.N_STATE + dyn.N_DIAG:].copy()
-        rates = np.array([x[8], x[9] * math.cos(x[1]), -x[9] * math.sin(x[1])])
-        return {"strut_defl_m": defl, "accel_m_per_s2": sf, "rate_rad_per_s": rates}
+        out = np.empty(N_SENSOR_VALUES)
+        out[0:4] = f[dyn.N_STATE + dyn.D_DEFL:dyn.N_STATE + dyn.D_DEFL + 4]
+        out[4:7] = f[dyn.N_STATE + dyn.N_DIAG:]
+        out[7], out[8], out[9] = x[8], x[9] * math.cos(x[1]), -x[9] * math.sin(x[1])
+        return out
+
+    def true_sensors(self) -> dict[str, np.ndarray]:
+        """Noise-free sensor values at the current state (SI units)."""
+        v = self._true_sensor_vector()
+        return {"strut_defl_m": v[0:4].copy(), "accel_m_per_s2": v[4:7].copy(), "rate_rad_per_s": v[7:10].copy()}
+
+    def _sensor_model(self):
+        """Per sensor value (``_true_sensor_vector`` order, strut in mm): scale from SI, bias,
+        noise sigma, DBC range (a sensor clips at the end of its range rather than wrapping)."""
+        if self._sensor_constants is None:
+            pc = self.config.plant
+            scale = np.array([1e3] * 4 + [1.0] * 6)
+            bias = np.array([0.0] * 4 + list(pc.accel_bias_m_per_s2) + list(pc.gyro_bias_rad_per_s))
+            # Noise is drawn per sensor group in frame order, only for groups with noise (the
+            # same stream as one normal() call per group: Generator.normal is scale * z).
+            sigma = [pc.strut_noise_mm] * 4 + [pc.accel_noise_m_per_s2] * 3 + [pc.gyro_noise_rad_per_s] * 3
+            noisy = np.array([k for k, s in enumerate(sigma) if s], dtype=np.intp)
+            ranges = {}
+            for name, _ in SENSOR_FRAMES:
+                ranges.update({s.name: (s.minimum, s.maximum) for s in self._encoder.db.get_message_by_name(name).signals})
+            names = [n for _, frame_names in SENSOR_FRAMES for n in frame_names]
+            lo = np.array([ranges[n][0] for n in names], float)
+            hi = np.array([ranges[n][1] for n in names], float)
+            self._sensor_constants = (scale, bias, noisy, np.array(sigma)[noisy], lo, hi)
+        return self._sensor_constants
 
     def sensor_frames(self, t_cycle_start: float) -> list[can.Message]:
         """The vehicle's sensor frames of the cycle starting at t_cycle_start: the plant is first
         advanced to the sampling instant t_cycle_start + plant.sensor_phase_s; STRUT_POS, IMU_ACCEL,
         IMU_RATE then follow back to back (FRAME_SPACING_S), SUSP_MODE_REQ every 10th cycle."""
-        pc = self.config.plant
-        t_sample = t_cycle_start + pc.sensor_phase_s
+        t_sample = t_cycle_start + self.config.plant.sensor_phase_s
         self.advance(t_sample)
-        true = self.true_sensors()
-        rng = self._noise
-        strut_mm = true["strut_defl_m"] * 1e3 + rng.normal(0.0, pc.strut_noise_mm, 4) if pc.strut_noise_mm else true["strut_defl_m"] * 1e3
-        accel = true["accel_m_per_s2"] + np.asarray(pc.accel_bias_m_per_s2) + (
-            rng.normal(0.0, pc.accel_noise_m_per_s2, 3) if pc.accel_noise_m_per_s2 else 0.0)
-        rate = true["rate_rad_per_s"] + np.asarray(pc.gyro_bias_rad_per_s) + (
-            rng.normal(0.0, pc.gyro_noise_rad_per_s, 3) if pc.gyro_noise_rad_per_s else 0.0)
-        frames = [
-            ("STRUT_POS", {f"StrutDefl_{c.upper()}": v for c, v in zip(CORNERS, strut_mm)}),
-            ("IMU_ACCEL", dict(zip(("AccelX", "AccelY", "AccelZ"), accel))),
-            ("IMU_RATE", dict(zip(("RollRate", "PitchRate", "YawRate"), rate))),
-        ]
+        scale, bias, noisy, sigma, lo, hi = self._sensor_model()
+        measured = self._true_sensor_vector() * scale + bias
+        if len(noisy):
+            measured[noisy] += self._noise.standard_normal(len(noisy)) * sigma
+        values = np.minimum(np.maximum(measured, lo), hi).tolist()
+        frames = [(name, dict(zip(names, values[start:start + len(names)])))
+                  for (name, names), start in zip(SENSOR_FRAMES, SENSOR_FRAME_STARTS)]
         cycle = int(round(t_cycle_start / SENSOR_PERIOD_S))
         if cycle % MODE_REQ_EVERY == 0:
             frames.append(("SUSP_MODE_REQ", {"ModeReq": int(self.mode_request)}))
         out = []
         for k, (name, signals) in enumerate(frames):
-            frame_id, data = self._encoder.encode(name, self._saturate(name, signals))
+            frame_id, data = self._encoder.encode(name, signals)
             out.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
                                    timestamp=t_sample + k * FRAME_SPACING_S))
         self.stats["frames_sent"] += len(out)
-        return out
-
-    def _saturate(self, name: str, signals: dict) -> dict:
-        """A sensor clips at the end of its range (the DBC range) rather than wrapping."""
-        ranges = self._ranges.get(name)
-        if ranges is None:
-            msg = self._encoder.db.get_message_by_name(name)
-            ranges = self._ranges[name] = {s.name: (s.minimum, s.maximum) for s in msg.signals}
-        out = {}
-        for key, value in signals.items():
-            if isinstance(value, int):
-                out[key] = value
-                continue
-            lo, hi = ranges[key]
-            out[key] = min(max(float(value), lo), hi)
         return out
 
     def on_frame(self, msg: can.Message, t_s: float | None = None) -> bool:

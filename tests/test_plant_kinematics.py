@@ -68,3 +68,29 @@ def test_kernel_roll_axis_frame_equals_the_rollaxis_module(setup):
     zr, pr, tr = velocities_at_ra(frame, qd[0], qd[1], qd[2], 0.0)
     kinetic = 0.5 * (v.mass_body_kg * zr ** 2 + frame.inertia_xx * pr ** 2 + frame.inertia_yy * tr ** 2)
     assert 0.5 * qd @ M @ qd == pytest.approx(kinetic, rel=1e-6)
+
+
+def test_analytic_mass_matrix_derivative_equals_its_central_difference(setup):
+    """Lagrange's velocity terms use dM/dw from forward-mode derivatives of the roll-centre
+    construction; they must be the derivative of the very M the kinetic energy uses."""
+    config, _ = setup
+    from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
+    from plant_sim.tracks import make_track  # noqa: PLC0415
+    plant = VehiclePlant(config, make_track("bump-sym"), record_hz=0.0)
+    P, kin = plant._kernel_args()[:2]
+    rng = np.random.default_rng(3)
+    h = 1e-5
+    for _ in range(10):
+        w = rng.uniform(-0.15, 0.15, 4)
+        dM = np.zeros((4, 3, 3))
+        dyn.mass_matrix_travel_derivatives(w, P, kin, dM)
+        for i in range(4):
+            plus, minus, ra = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(5)
+            step = np.zeros(4)
+            step[i] = h
+            dyn._mass_matrix_at(w + step, P, kin, plus, ra)
+            dyn._mass_matrix_at(w - step, P, kin, minus, ra)
+            central = (plus - minus) / (2.0 * h)
+            assert np.max(np.abs(dM[i])) > 1e3   # the roll axis really moves with the travel
+            np.testing.assert_allclose(dM[i], central, rtol=0.0, atol=1e-7 * np.max(np.abs(dM[i])))
+            np.testing.assert_array_equal(dM[i], dM[i].T)

@@ -169,3 +169,19 @@ def test_clock_and_frame_trigger_reach_identical_decisions():
     assert [(tr.from_state, tr.to_state, tr.cause) for tr in core_clock.transitions] == \
            [(tr.from_state, tr.to_state, tr.cause) for tr in core_frame.transitions]
     assert len(core_frame.transitions) >= 4
+
+
+def test_frame_trigger_places_no_cycle_for_unusable_timestamps_and_restarts_after_a_clock_jump():
+    from firmware_py.scheduler import CLOCK_JUMP_S, GRID_TIME_LIMIT_S
+
+    core = RecordingCore()
+    trig = FrameTrigger(core, PERIOD_S)
+    for t in (float("nan"), float("inf"), -float("inf"), 2 * GRID_TIME_LIMIT_S):
+        assert trig.feed(1, b"", t) == []                  # handed over, no grid
+    assert trig.next_cycle_time is None and trig.unplaceable_timestamps == 4
+    assert trig.feed(1, b"", 0.0123) == []
+    assert [t for t, _ in trig.feed(1, b"", 0.0355)] == [2 * PERIOD_S, 3 * PERIOD_S]
+    jump_to = 0.04 + CLOCK_JUMP_S + 1.0
+    assert trig.feed(1, b"", jump_to) == [] and trig.clock_jumps == 1
+    assert trig.next_cycle_time > jump_to >= trig.next_cycle_time - PERIOD_S
+    assert sum(1 for e in core.events if e[0] == "frame") == 7
