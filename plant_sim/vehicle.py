@@ -176,6 +176,9 @@ class VehiclePlant:
             raise ValueError(f"damper must be one of {DAMPER_MODELS}, not {damper!r}")
         if config.geometry is None:
             raise ValueError("the configuration has no [geometry] section (firmware_py.kinematics missing)")
+        # The tire sees the road through its own contact patch: the configured contact length
+        # decides the enveloping, whatever length the track was made with.
+        track = track.enveloped(config.suspension.tire_contact_length_m)
         self.config, self.track, self.damper_model = config, track, damper
         self.speed_kmh = track.speed_kmh if speed_kmh is None else float(speed_kmh)
         self.seed = int(seed)

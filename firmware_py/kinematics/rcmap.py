@@ -220,28 +220,26 @@ class RollCentreMap:
         return res
 
 
-def _lookup_axle(t: _AxleTable, d_left: float, d_right: float, rc: list, tc_left: list, tc_right: list,
-                 travel: list, ratio: list, k: int) -> bool:
+def _cell(t: _AxleTable, deflection: float) -> tuple[int, float, bool]:
+    """Grid cell index, fraction within it, and whether the deflection lay on the grid (a value
+    off the grid, or NaN, is clamped to the nearest edge)."""
+    u = (deflection - t.d0) * t.inv_step
     ok = True
-    last = t.last
-    u = (d_left - t.d0) * t.inv_step
     if not u >= 0.0:  # below the grid, or NaN
         u, ok = 0.0, False
-    elif u > last:
-        u, ok = last, False
+    elif u > t.last:
+        u, ok = t.last, False
     i = int(u)
     if i >= t.n - 1:
         i = t.n - 2
-    fl = u - i
-    v = (d_right - t.d0) * t.inv_step
-    if not v >= 0.0:
-        v, ok = 0.0, False
-    elif v > last:
-        v, ok = last, False
-    j = int(v)
-    if j >= t.n - 1:
-        j = t.n - 2
-    fr = v - j
+    return i, u - i, ok
+
+
+def _lookup_axle(t: _AxleTable, d_left: float, d_right: float, rc: list, tc_left: list, tc_right: list,
+                 travel: list, ratio: list, k: int) -> bool:
+    i, fl, ok_left = _cell(t, d_left)
+    j, fr, ok_right = _cell(t, d_right)
+    ok = ok_left and ok_right
 
     w = t.wheel
     b, c = i * _NW, i * _NW + _NW
