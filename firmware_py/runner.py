@@ -28,6 +28,12 @@
 - The bus state python-can reports (``bus.state``, where the backend knows it) is polled every
   ``BUS_STATE_POLL_S``; ERROR (error passive beyond recovery / bus-off) is a bus error for the
   core (SAFE, held for the recovery debounce after the last poll that saw it).
+- Bus errors do not end the run: a failing receive (socketcan after ``ip link set CH down``:
+  ENETDOWN) or send is a bus error for the core (FaultBusError, SAFE, held for the recovery
+  debounce after the last one); the receive thread backs off and keeps reading
+  (``ReceiveQueue``), frames that cannot be sent are dropped (not in ``--log``, counted in the
+  summary), and once the interface is up again frames flow and the controller recovers after
+  the debounce.
 - ``--scenario demo``: a second bus on the same channel plays plausible sensor frames at their
   cycle times, with a 150 ms sensor dropout at 0.6 s so the controller visibly goes SAFE and
   recovers after the debounce.
@@ -66,6 +72,12 @@ SCENARIOS = ("demo",)
 # bus-off lasts far longer than this; the core's recovery debounce (0.5 s) outlasts the interval,
 # so a persisting ERROR state keeps the controller SAFE without a gap.
 BUS_STATE_POLL_S = 0.2
+# Back-off of the receive thread after a failed recv, doubling per error in a row. The cap stays
+# below the recovery debounce (supervision.recovery_debounce_s, 0.5 s): a bus that keeps failing
+# is reported again before the last report's hold expires, so the controller stays SAFE without
+# a gap; and a link that comes back is read again within the cap.
+RECEIVE_BACKOFF_MIN_S = 0.01
+RECEIVE_BACKOFF_MAX_S = 0.2
 
 
 # ------------------------------------------------------------------------------------------------
@@ -96,17 +108,51 @@ def setup_logging(verbose: int) -> None:
 # receiving
 # ------------------------------------------------------------------------------------------------
 class ReceiveQueue(can.Listener):
-    """Hands received frames to the control loop, stamped in the receiving thread."""
+    """Hands received frames to the control loop, stamped in the receiving thread.
 
-    def __init__(self, stamp):
+    A failing ``bus.recv`` (socketcan: ENETDOWN once the interface is set down, ENODEV, a closed
+    socket) reaches ``on_error`` in the Notifier's thread. The error goes to the loop as
+    ``(None, exc)`` (a bus error for the core) and the call returns True, i.e. handled: the
+    Notifier then keeps reading instead of ending its thread, so frames flow again once the
+    interface is back. Before returning, the thread backs off (RECEIVE_BACKOFF_*): a bus whose
+    recv fails at once on every call would otherwise spin and flood the queue.
+    """
+
+    def __init__(self, stamp, *, backoff_min_s: float | None = None, backoff_max_s: float | None = None):
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self._stamp = stamp
+        self.backoff_min_s = RECEIVE_BACKOFF_MIN_S if backoff_min_s is None else backoff_min_s
+        self.backoff_max_s = RECEIVE_BACKOFF_MAX_S if backoff_max_s is None else backoff_max_s
+        self.errors = 0                 # receive errors in total
+        self.recoveries = 0             # times a frame arrived after a run of errors
+        self._consecutive_errors = 0
+        self._stopping = threading.Event()
 
     def on_message_received(self, msg: can.Message) -> None:
+        if self._consecutive_errors:
+            log.warning("receiving again after %d receive error(s)", self._consecutive_errors,
+                        extra={"fields": {"event": "receive_recovered", "errors": self._consecutive_errors}})
+            self._consecutive_errors = 0
+            self.recoveries += 1
         self.queue.put((self._stamp(msg), msg))
 
-    def on_error(self, exc: Exception) -> None:
+    def on_error(self, exc: Exception) -> bool:
+        self.errors += 1
+        self._consecutive_errors += 1
+        if self._consecutive_errors == 1:
+            log.warning("receive failed: %s; retrying", exc,
+                        extra={"fields": {"event": "receive_error", "error": str(exc)}})
         self.queue.put((None, exc))
+        self._stopping.wait(self.backoff_s(self._consecutive_errors))
+        return True
+
+    def backoff_s(self, consecutive_errors: int) -> float:
+        """Pause after the n-th error in a row: doubling from the minimum, capped."""
+        return min(self.backoff_max_s, self.backoff_min_s * 2.0 ** min(consecutive_errors - 1, 30))
+
+    def stop(self) -> None:
+        """Ends a back-off pause at once (before ``Notifier.stop`` joins the thread)."""
+        self._stopping.set()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -118,7 +164,9 @@ class DemoScenario(threading.Thread):
     Body heave/pitch/roll motion of a vehicle driving over gentle undulations: struts +-15 mm at
     1.2...1.9 Hz with 0.1 mm noise, specific force around +9.81 m/s^2, rates of a few 0.01 rad/s.
     Every frame stops for ``dropout_s`` at ``dropout_at_s``: the controller goes SAFE and comes
-    back after the recovery debounce. ModeReq repeats ``mode`` every 100 ms.
+    back after the recovery debounce. ModeReq repeats ``mode`` every 100 ms. Like a sensor node,
+    it keeps its schedule through bus errors (an interface set down): a frame that cannot be sent
+    is counted in ``send_failures`` and dropped; ``error`` holds the latest such error.
     """
 
     def __init__(self, bus: can.BusABC, mode: ControlMode, *, seed: int = 1, period_s: float = 0.01,
@@ -131,6 +179,7 @@ class DemoScenario(threading.Thread):
         self.rng = np.random.default_rng(seed)
         self.encoder = FrameEncoder()
         self.sent = 0
+        self.send_failures = 0
         self.stop_event = threading.Event()
         self.error: Exception | None = None
 
@@ -156,27 +205,32 @@ class DemoScenario(threading.Thread):
     def run(self) -> None:
         t0 = time.monotonic()
         k = 0
-        try:
-            while not self.stop_event.is_set():
-                now = time.monotonic()
-                due = t0 + k * self.period_s
-                if now < due:
-                    self.stop_event.wait(due - now)
-                    continue
-                t = k * self.period_s
-                if not self.dropout[0] <= t < self.dropout[1]:
-                    for name, signals in self.frames_at(k):
-                        frame_id, data = self.encoder.encode(name, signals)
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            due = t0 + k * self.period_s
+            if now < due:
+                self.stop_event.wait(due - now)
+                continue
+            t = k * self.period_s
+            if not self.dropout[0] <= t < self.dropout[1]:
+                for name, signals in self.frames_at(k):
+                    frame_id, data = self.encoder.encode(name, signals)
+                    try:
                         self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+                    except (can.CanError, OSError) as exc:
+                        self.send_failures += 1
+                        self.error = exc
+                    else:
                         self.sent += 1
-                else:
-                    self.frames_at(k)   # keep the noise sequence independent of the dropout
-                # The controller's frames reach this bus too; drain them so its queue stays small.
+            else:
+                self.frames_at(k)   # keep the noise sequence independent of the dropout
+            # The controller's frames reach this bus too; drain them so its queue stays small.
+            try:
                 while self.bus.recv(timeout=0) is not None:
                     pass
-                k += 1
-        except can.CanError as exc:
-            self.error = exc
+            except (can.CanError, OSError) as exc:
+                self.error = exc
+            k += 1
 
 
 # ------------------------------------------------------------------------------------------------
@@ -201,14 +255,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Runner:
-    def __init__(self, args, config):
+    """One controller run (``run()``) as the command line configured it.
+
+    ``bus_factory(spec)`` opens each bus (the controller's, and the demo scenario's second one);
+    default ``firmware_py.bus.open_bus``. Tests pass buses of their own through it.
+    """
+
+    def __init__(self, args, config, *, bus_factory=open_bus):
         self.args = args
         self.config = config
+        self.bus_factory = bus_factory
         self.stop_requested = False
         self.stop_reason = ""
         self.sent_ok = {}
         self.send_failures = 0
+        self._send_failing = False
         self.would_send = 0
+        self.receiver: ReceiveQueue | None = None
         self.frame_log: can.Listener | None = None
         self.shadow_log: can.Listener | None = None
         self.notifier: sdnotify.SdNotifier | None = None
@@ -236,10 +299,18 @@ class Runner:
                 continue
             try:
                 self.bus.send(msg, timeout=self.config.runtime.period_s)
-            except can.CanError as exc:
+            except (can.CanError, OSError) as exc:
                 self.send_failures += 1
                 self.core.report_bus_error(self._now_core(), f"send failed: {exc}")
+                if not self._send_failing:
+                    self._send_failing = True
+                    log.warning("send failed: %s (frames that cannot be sent are dropped)", exc,
+                                extra={"fields": {"event": "send_error", "error": str(exc)}})
                 continue
+            if self._send_failing:
+                self._send_failing = False
+                log.warning("sending again (%d frame(s) dropped so far)", self.send_failures,
+                            extra={"fields": {"event": "send_recovered", "failures": self.send_failures}})
             self.sent_ok[frame_id] = self.sent_ok.get(frame_id, 0) + 1
             if self.frame_log is not None:
                 self.frame_log.on_message_received(msg)
@@ -289,8 +360,9 @@ class Runner:
         mode = ControlMode.from_cli(args.mode) if args.mode else None
         self.core = ControllerCore(config, mode)
         spec = resolve_bus_spec(config, args.interface, args.channel)
-        self.bus = open_bus(spec)
+        self.bus = self.bus_factory(spec)
         scenario_bus = None
+        receiver = None
         notifier = None
         scenario = None
         drops_before = read_drop_counters(spec.interface, spec.channel)
@@ -307,11 +379,13 @@ class Runner:
                 except (OSError, ValueError) as exc:
                     raise BusOpenError(f"cannot write frame log {args.log}: {exc}") from None
             if args.scenario == "demo":
-                scenario_bus = open_bus(spec)
+                scenario_bus = self.bus_factory(spec)
                 scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
                                         period_s=config.runtime.period_s)
             stamp = (lambda msg: time.monotonic()) if args.trigger == "clock" else (lambda msg: msg.timestamp)
-            receiver = ReceiveQueue(stamp)
+            # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
+            self.receiver = receiver = ReceiveQueue(stamp, backoff_max_s=min(
+                RECEIVE_BACKOFF_MAX_S, config.supervision.recovery_debounce_s / 2))
             listeners = [receiver] + ([self.frame_log] if self.frame_log else [])
             notifier = can.Notifier(self.bus, listeners, timeout=0.05)
             for signum in (signal.SIGINT, signal.SIGTERM):
@@ -349,6 +423,8 @@ class Runner:
             if scenario is not None:
                 scenario.stop_event.set()
                 scenario.join(timeout=1.0)
+            if receiver is not None:
+                receiver.stop()
             if notifier is not None:
                 notifier.stop()
             if self.frame_log is not None:
@@ -461,7 +537,11 @@ class Runner:
             f"{name(i)} {n}" for i, n in sorted(counts.items())) or "none")
             + (f"; send failures {self.send_failures}" if self.send_failures else ""))
         if scenario is not None:
-            lines.append(f"scenario:   {scenario.sent} sensor frames sent")
+            lines.append(f"scenario:   {scenario.sent} sensor frames sent"
+                         + (f", {scenario.send_failures} failed" if scenario.send_failures else ""))
+        if self.receiver is not None and self.receiver.errors:
+            lines.append(f"receive errors: {self.receiver.errors} "
+                         f"(receiving again {self.receiver.recoveries} time(s))")
         lines.append("states:     " + ", ".join(f"{ControllerState(s).name} {n}"
                                                for s, n in sorted(stats.state_cycles.items())) + " cycles")
         for tr in core.transitions:

@@ -16,12 +16,15 @@ means little). Sections of the JSON object:
   measured against the same nominal grid t0 + k * period.
 - ``cycle_compute_us``: one full cycle (every ``on_frame`` of the period's frames, then
   ``cycle()``) timed offline on the same recorded frames, with the configured GC mode. The
-  per-stage breakdown comes from a second, instrumented core: the functions the core calls
-  (E2E check, cantools decode, map lookup, estimation, roll-axis frame, allocation, encoding)
-  are wrapped on that core's own objects only (its own DBC, so the shared database is not
-  touched) and timed per call; stages are exclusive (a parent minus the timed calls inside it).
-  The production objects carry no hooks, so the instrumentation costs nothing when off; the
-  instrumented total is reported so the wrappers' own cost is visible.
+  per-stage breakdown (``STAGES``) comes from a second, instrumented core: the functions the
+  core calls on its hot path (E2E check, the DBC-generated ``MessageCodec.decode_raw`` and
+  ``encode_values``, ``FrameEncoder.encode_values`` with its alive counter and E2E protect, map
+  lookup, estimation, roll-axis frame, allocation) are wrapped on that core's own objects only
+  (its own DBC, hence its own generated codecs, so the shared ones are not touched) and timed per
+  call; stages are exclusive (a parent minus the timed calls inside it) and add up to the
+  instrumented cycle. ``stages_not_timed`` lists any stage that read 0 (a hook the core no longer
+  calls). The production objects carry no hooks, so the instrumentation costs nothing when off;
+  the instrumented total is reported so the wrappers' own cost is visible.
 - ``latency_us``: in the loop, reception of the last sensor frame before a cycle to the return
   of ``bus.send`` of that cycle's DAMPER_CMD; with the clock trigger this is dominated by
   where the sensors' phase puts their frames in the period (``plant.sensor_phase_s``), so the
@@ -558,6 +561,8 @@ class _StageTimer:
 
     def patch(self, obj, attr: str, name: str) -> None:
         """Wraps ``obj.attr`` (an instance or module attribute); undone by ``restore``."""
+        if any(o is obj and a == attr for o, a, _, _ in self._restore):
+            raise ValueError(f"{attr} of {obj!r} is wrapped already: it would be timed twice")
         had = attr in vars(obj)
         self._restore.append((obj, attr, had, vars(obj).get(attr)))
         setattr(obj, attr, self.wrap(name, getattr(obj, attr)))
@@ -571,46 +576,67 @@ class _StageTimer:
         self._restore.clear()
 
 
-# (stage, parents' names it is subtracted from) in report order; every stage is exclusive.
+# Stages in report order; every stage is exclusive (a parent's time minus the timed calls inside
+# it), so the stages add up to the instrumented cycle. The hooks are what ControllerCore calls on
+# its hot path: the codecs generated from the DBC (codec.MessageCodec), E2E, the law's parts.
 STAGES = (
-    ("receive_e2e_check", "E2EReceiver.check (autosar-e2e CRC, counter)"),
-    ("receive_decode", "cantools Message.decode in the supervisor"),
+    ("receive_e2e_check", "E2EReceiver.check: autosar-e2e CRC, alive-counter sequence"),
+    ("receive_decode_generated", "MessageCodec.decode_raw (generated from the DBC) in the supervisor"),
     ("receive_plausibility", "on_frame minus the two above: plausibility, stuck detection, stats"),
-    ("supervise", "cycle() minus the control law and encoding: deadlines, validity, state "
-                  "machine, faults, inputs"),
+    ("supervise", "cycle() minus the control law and FrameEncoder.encode_values: deadlines, "
+                  "validity, mode, state machine, faults, inputs, status values"),
     ("estimate", "ControlLaw._estimate minus the map: strut velocities, body state"),
     ("map", "RollCentreMap.lookup"),
     ("roll_axis", "roll_axis_frame + velocities_at_ra"),
     ("allocate", "ForceAllocator.allocate*"),
-    ("skyhook_realise", "ControlLaw.step minus the above: demands, realisation, slew"),
-    ("encode_cantools", "cantools Message.encode (strict) for DAMPER_CMD + SUSP_STATUS"),
-    ("encode_e2e", "FrameEncoder.encode minus cantools: E2E protect, copies"),
+    ("skyhook_realise", "ControlLaw.step/observe minus the above: demands, realisation, slew"),
+    ("encode_generated", "MessageCodec.encode_values (generated from the DBC) for DAMPER_CMD + "
+                         "SUSP_STATUS"),
+    ("encode_e2e", "FrameEncoder.encode_values minus the generated encoder: alive counter, "
+                   "autosar-e2e P01 protect (CRC), copies"),
 )
 
 
-def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict:
-    """Per-stage times (µs per cycle) from an instrumented core on its own DBC objects."""
-    import cantools  # noqa: PLC0415
-    from dbc import dbc_path  # noqa: PLC0415
-    from firmware_py.control import law as law_module  # noqa: PLC0415
-    from firmware_py.runtime import ControllerCore  # noqa: PLC0415
+def _stage_values(a) -> dict[str, int]:
+    """ns per stage from the accumulated ns per hook (see instrument_core for the hooks)."""
+    law = a["step"] + a["observe"]
+    return {
+        "receive_e2e_check": a["e2e_check"],
+        "receive_decode_generated": a["decode_raw"],
+        "receive_plausibility": a["on_frame"] - a["e2e_check"] - a["decode_raw"],
+        "supervise": a["cycle"] - law - a["encode_values"],
+        "estimate": a["estimate"] - a["map"],
+        "map": a["map"],
+        "roll_axis": a["roll_axis"],
+        "allocate": a["allocate"],
+        "skyhook_realise": law - a["estimate"] - a["roll_axis"] - a["allocate"],
+        "encode_generated": a["encode_generated"],
+        "encode_e2e": a["encode_values"] - a["encode_generated"],
+    }
 
-    db = cantools.database.load_file(str(dbc_path()), strict=True)
-    core = ControllerCore(config, mode, db=db)
-    law = core.control_law
-    timer = _StageTimer()
+
+def instrument_core(core, timer: _StageTimer) -> None:
+    """Wraps the hooks the stages are computed from on ``core``'s own objects (and the law
+    module's two roll-axis functions); ``timer.restore()`` undoes every wrapper. Give the core
+    its own database: the generated codecs are shared by every core of one database."""
+    from firmware_py.codec import received_frame_ids, sent_frame_ids  # noqa: PLC0415
+    from firmware_py.control import law as law_module  # noqa: PLC0415
+
+    sup, encoder = core.supervisor, core.encoder
     timer.patch(core, "on_frame", "on_frame")
     timer.patch(core, "cycle", "cycle")
-    timer.patch(core.supervisor.e2e, "check", "e2e")
-    for msg in {id(m): m for m in (*core.supervisor._messages.values(),  # noqa: SLF001
-                                   core.supervisor.mode_msg)}.values():
-        timer.patch(msg, "decode", "decode")
-    timer.patch(core.encoder, "encode", "encode")
-    for msg in db.messages:
-        if "SUSP" in msg.senders:
-            timer.patch(msg, "encode", "encode_cantools")
+    timer.patch(sup.e2e, "check", "e2e_check")
+    # The supervisor holds SUSP_MODE_REQ's codec twice (codecs and _mode_codec): one object.
+    for frame_id in sorted(received_frame_ids(core.db)):
+        timer.patch(sup.codecs[frame_id], "decode_raw", "decode_raw")
+    timer.patch(encoder, "encode_values", "encode_values")
+    for frame_id in sorted(sent_frame_ids(core.db)):
+        timer.patch(encoder.codecs[frame_id], "encode_values", "encode_generated")
+    law = core.control_law
     if law is not None:
         timer.patch(law, "step", "step")
+        if core._law_observe is not None:  # noqa: SLF001 - the core binds observe once
+            timer.patch(core, "_law_observe", "observe")
         timer.patch(law, "_estimate", "estimate")
         timer.patch(law.rc_map, "lookup", "map")
         for attr in ("allocate", "allocate_degraded", "allocate_design"):
@@ -618,6 +644,16 @@ def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict
         timer.patch(law_module, "roll_axis_frame", "roll_axis")
         timer.patch(law_module, "velocities_at_ra", "roll_axis")
 
+
+def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict:
+    """Per-stage times (µs per cycle) from an instrumented core on its own DBC objects."""
+    import cantools  # noqa: PLC0415
+    from dbc import dbc_path  # noqa: PLC0415
+    from firmware_py.runtime import ControllerCore  # noqa: PLC0415
+
+    db = cantools.database.load_file(str(dbc_path()), strict=True)
+    core = ControllerCore(config, mode, db=db)
+    timer = _StageTimer()
     per_cycle = traffic.by_cycle()[:cycles]
     period = float(config.runtime.period_s)
     pc = time.perf_counter_ns
@@ -625,6 +661,7 @@ def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict
     totals = []
     gc_freeze = bool(config.runtime.gc_freeze)
     try:
+        instrument_core(core, timer)
         with _gc_mode(gc_freeze):
             for k, frames in enumerate(per_cycle):
                 timer.acc.clear()
@@ -634,18 +671,8 @@ def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict
                     core.on_frame(frame_id, data, t_base + offset)
                 core.cycle(t_base + period)
                 totals.append(pc() - t_start)
-                a = timer.acc
-                rows["receive_e2e_check"].append(a["e2e"])
-                rows["receive_decode"].append(a["decode"])
-                rows["receive_plausibility"].append(a["on_frame"] - a["e2e"] - a["decode"])
-                rows["supervise"].append(a["cycle"] - a["step"] - a["encode"])
-                rows["estimate"].append(a["estimate"] - a["map"])
-                rows["map"].append(a["map"])
-                rows["roll_axis"].append(a["roll_axis"])
-                rows["allocate"].append(a["allocate"])
-                rows["skyhook_realise"].append(a["step"] - a["estimate"] - a["roll_axis"] - a["allocate"])
-                rows["encode_cantools"].append(a["encode_cantools"])
-                rows["encode_e2e"].append(a["encode"] - a["encode_cantools"])
+                for name, value in _stage_values(timer.acc).items():
+                    rows[name].append(value)
                 if gc_freeze:
                     gc.collect(0)
     finally:
@@ -659,8 +686,11 @@ def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict
                         "share_of_mean": float(values.mean() * 1e3 / mean_total) if mean_total else None,
                         "what": what}
     return {"stages_us": stages,
+            # a stage that reads 0 was never reached (or its hook went stale): say so
+            "stages_not_timed": [name for name, s in stages.items() if not s["mean"] > 0.0],
             "instrumented_total_us": _percentiles(np.asarray(totals, float) * 1e-3),
-            "timed_calls_per_cycle": {k: v / max(1, len(per_cycle)) for k, v in sorted(timer.calls.items())}}
+            "timed_calls_per_cycle": {k: v / max(1, len(per_cycle)) for k, v in sorted(timer.calls.items())},
+            "controller_states": {s.name: n for s, n in core.stats.state_cycles.items()}}
 
 
 # ------------------------------------------------------------------------------------------
@@ -871,8 +901,10 @@ def format_text(r: dict) -> str:
         f"cycle compute: p50 {cyc['p50']:.0f} us, p99 {cyc['p99']:.0f} us, max {cyc['max']:.0f} us",
     ]
     for name, s in cyc["stages_us"].items():
-        lines.append(f"  {name:<22} p50 {s['p50']:8.1f} us  p99 {s['p99']:8.1f} us  "
+        lines.append(f"  {name:<24} p50 {s['p50']:8.1f} us  p99 {s['p99']:8.1f} us  "
                      f"{(s['share_of_mean'] or 0) * 100:5.1f} %")
+    if cyc["stages_not_timed"]:
+        lines.append(f"  stages that read 0 (never reached): {', '.join(cyc['stages_not_timed'])}")
     lines += [
         f"plant realtime factor ({PLANT_TRACK}): {r['plant_realtime_factor']:.0f}x",
         f"replay: {rep['frames_per_s']:,.0f} frames/s ({rep['x_realtime']:.0f}x real time); baseline "

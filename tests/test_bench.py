@@ -47,6 +47,7 @@ def test_cycle_compute_latency_plant_replay(result):
     cyc = result["cycle_compute_us"]
     assert cyc["p50"] <= cyc["p99"] <= cyc["max"]
     assert set(cyc["stages_us"]) == {name for name, _ in bench.STAGES}
+    assert cyc["stages_not_timed"] == []
     for stage in cyc["stages_us"].values():
         assert _is_number(stage["p50"]) and _is_number(stage["p99"]) and _is_number(stage["mean"])
     assert _is_number(result["latency_us"]["p50"]) and _is_number(result["latency_us"]["p99"])
@@ -90,14 +91,93 @@ def test_drift_is_the_fitted_rate_error():
         assert bench._drift_ppm(list(starts), period) == pytest.approx(ppm, abs=3.0)
 
 
+def _callables(obj) -> dict:
+    return {name: value for name, value in vars(obj).items() if callable(value)}
+
+
+def _hooked_objects(core) -> list:
+    from firmware_py.control import law as law_module
+
+    law = core.control_law
+    return [core, core.supervisor, core.supervisor.e2e, core.encoder,
+            *core.encoder.codecs.values(), law, law.rc_map, law.allocator, law_module]
+
+
+def test_every_stage_is_timed_and_the_stages_add_up(config):
+    """On traffic where the controller runs ACTIVE every stage's hook is called by the core
+    (a stage reading 0 means the core no longer calls what is wrapped), and the exclusive stages
+    add up to the instrumented on_frame + cycle time."""
+    traffic = bench.record_sensor_traffic(config, 0.3, seed=2)
+    out = bench.bench_stages(config, traffic, traffic.cycles)
+    assert out["controller_states"].get("ACTIVE", 0) > 0
+    assert out["stages_not_timed"] == []
+    for name, stage in out["stages_us"].items():
+        assert stage["p50"] > 0.0 and stage["mean"] > 0.0, name
+    calls = out["timed_calls_per_cycle"]
+    for hook in ("on_frame", "cycle", "e2e_check", "decode_raw", "encode_values", "encode_generated",
+                 "step", "estimate", "map", "roll_axis", "allocate"):
+        assert calls.get(hook, 0) > 0, hook
+    # one decode per accepted sensor frame, one generated encode per frame sent (two per cycle)
+    assert calls["encode_generated"] == calls["encode_values"] == 2 * calls["cycle"]
+    assert calls["decode_raw"] <= calls["e2e_check"] <= calls["on_frame"]
+    shares = sum(s["share_of_mean"] for s in out["stages_us"].values())
+    # the on_frame/cycle wrappers sit inside the instrumented total: the stages cover it up to them
+    assert 0.5 < shares <= 1.0 + 1e-9
+
+
+def test_stage_values_are_exclusive():
+    """Each hook's time lands in exactly one stage: every hook of a known amount, distinct
+    powers of two, shows up once in the sum of the stages."""
+    hooks = ("on_frame", "cycle", "e2e_check", "decode_raw", "encode_values", "encode_generated",
+             "step", "observe", "estimate", "map", "roll_axis", "allocate")
+    # nest like the core: children are small, parents hold their children
+    own = {name: 1 << (3 * i) for i, name in enumerate(hooks)}
+    acc = dict(own)
+    acc["on_frame"] += own["e2e_check"] + own["decode_raw"]
+    acc["estimate"] += own["map"]
+    acc["step"] += acc["estimate"] + own["roll_axis"] + own["allocate"]
+    acc["encode_values"] += own["encode_generated"]
+    acc["cycle"] += acc["step"] + own["observe"] + acc["encode_values"]
+    values = bench._stage_values(acc)
+    assert set(values) == {name for name, _ in bench.STAGES}
+    assert all(v > 0 for v in values.values())
+    assert sum(values.values()) == acc["on_frame"] + acc["cycle"]
+    assert sum(values.values()) == sum(own.values())
+
+
 def test_stage_instrumentation_leaves_no_trace(config):
+    """The wrappers go on the instrumented core's own objects and all come off again; the shared
+    database's generated codecs, the shared map and the law module are never touched."""
+    import cantools
+
+    from dbc import dbc_path
+    from firmware_py.codec import message_codecs
     from firmware_py.control import law as law_module
     from firmware_py.kinematics.rcmap import RollCentreMap
+    from firmware_py.runtime import ControllerCore
 
-    before = (law_module.roll_axis_frame, law_module.velocities_at_ra)
+    shared_codecs = message_codecs(load_database())
+    shared_before = {fid: _callables(c) for fid, c in shared_codecs.items()}
+    module_before = (law_module.roll_axis_frame, law_module.velocities_at_ra)
     traffic = bench.record_sensor_traffic(config, 0.2, seed=2)
     bench.bench_stages(config, traffic, traffic.cycles)
-    assert (law_module.roll_axis_frame, law_module.velocities_at_ra) == before
-    shared = load_database()
-    assert all("encode" not in vars(m) and "decode" not in vars(m) for m in shared.messages)
+    assert (law_module.roll_axis_frame, law_module.velocities_at_ra) == module_before
+    assert {fid: _callables(c) for fid, c in shared_codecs.items()} == shared_before
     assert "lookup" not in vars(RollCentreMap.load_default(config))
+
+    core = ControllerCore(config, db=cantools.database.load_file(str(dbc_path()), strict=True))
+    objects = _hooked_objects(core)
+    before = [_callables(o) for o in objects]
+    timer = bench._StageTimer()
+    bench.instrument_core(core, timer)
+    assert [_callables(o) for o in objects] != before       # the wrappers are on these objects
+    assert core.encoder.codecs is not shared_codecs
+    with pytest.raises(ValueError):
+        timer.patch(core, "cycle", "cycle")                  # never wrapped (and timed) twice
+    for k, frames in enumerate(traffic.by_cycle()):
+        for offset, frame_id, data in frames:
+            core.on_frame(frame_id, data, k * traffic.period_s + offset)
+        core.cycle((k + 1) * traffic.period_s)
+    assert timer.calls["cycle"] == traffic.cycles
+    timer.restore()
+    assert [_callables(o) for o in objects] == before
