@@ -246,7 +246,10 @@ class _ResilientBLF:
 
     def __init__(self, path: Path, report: ReadReport):
         self.report = report
-        self.reader = can.BLFReader(str(path))  # parses (and validates) the file header
+        try:
+            self.reader = can.BLFReader(str(path))  # parses (and validates) the file header
+        except struct.error as exc:  # shorter than a file header: a logger killed before flushing
+            raise BLFParseError(f"not a BLF file (header unreadable: {exc})") from None
         self.file = self.reader.file
         self.frames = 0
 
@@ -286,6 +289,7 @@ class _ResilientBLF:
                 if signature != b"LOBJ" or obj_size < base_size:
                     self.report.add(f"BLF offset {object_start} (after frame {self.frames})",
                                     "corrupt object header; skipped to the next object")
+                    self._drop_split_object()
                     if not self._resync(object_start + 1):
                         return
                     continue
@@ -301,10 +305,16 @@ class _ResilientBLF:
         finally:
             reader.stop()
 
+    def _drop_split_object(self) -> None:
+        """An object split across containers loses its second half with a skipped container:
+        its first half must not be joined onto the next good container (a made-up frame)."""
+        self.reader._tail = b""  # noqa: SLF001
+
     def _container(self, body: bytes, offset: int, truncated: bool) -> Iterator[can.Message]:
         where = f"BLF offset {offset} (after frame {self.frames})"
         if len(body) < LOG_CONTAINER_STRUCT.size:
             self.report.add(where, "truncated log container")
+            self._drop_split_object()
             return
         method, _ = LOG_CONTAINER_STRUCT.unpack_from(body)
         payload = body[LOG_CONTAINER_STRUCT.size:]
@@ -316,10 +326,11 @@ class _ResilientBLF:
                 data = zlib.decompressobj().decompress(payload)
             except zlib.error as exc:
                 self.report.add(where, f"log container not decompressible ({exc}); skipped")
-                self.reader._tail = b""  # noqa: SLF001 - the split object is lost with it
+                self._drop_split_object()
                 return
         else:
             self.report.add(where, f"unknown container compression {method}; skipped")
+            self._drop_split_object()
             return
         if truncated:
             self.report.add(where, "log container truncated at end of file; frames up to the cut kept")

@@ -7,14 +7,21 @@ remote frames), fed to ``ControllerCore.on_frame`` + ``cycle`` directly or throu
 SUSP_STATUS with currents inside the damper's range, and the state machine only takes the
 documented transitions (runtime.py: INIT -> ACTIVE/DEGRADED/SAFE, ACTIVE <-> DEGRADED,
 ACTIVE/DEGRADED -> SAFE, SAFE -> ACTIVE/DEGRADED no earlier than the recovery debounce, never
-back to INIT).
+back to INIT). Every cycle is judged on its own frames (its State, ActiveMode and fault flags
+against the previous cycle's State and the documented rules), so several cycles run for one
+frame or one ``advance_to`` are each checked as they were sent, not against the core's final
+state.
 
-The normal run uses a few hundred examples per property; the ``slow`` variants use 10^5.
+The normal run uses a few hundred examples per property; the ``slow`` variants use
+``FUZZ_SLOW_EXAMPLES`` (default 10^5). Each example builds a fresh ControllerCore with a fresh
+ControlLaw; only the roll-centre map, read-only tables that take longer to load than the example
+takes to run, is loaded once and shared.
 """
 from __future__ import annotations
 
 import logging
 import math
+import os
 import tomllib
 
 import pytest
@@ -22,13 +29,16 @@ from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_protect
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_py.codec import (COUNTER_SIGNAL, CRC_SIGNAL, DAMPER_CMD, SUSP_STATUS, E2EReceiver,
-                               FrameDecoder, load_database, received_frame_ids, sent_frame_ids)
+from firmware_py.codec import (COUNTER_SIGNAL, CRC_SIGNAL, DAMPER_CMD, IMU_ACCEL, IMU_RATE,
+                               STRUT_POS, SUSP_STATUS, E2EReceiver, FrameDecoder, load_database,
+                               received_frame_ids, sent_frame_ids)
 from firmware_py.config import ConfigError, default_config_text, load_config
+from firmware_py.control.law import ControlLaw
 from firmware_py.damper import DamperCharacteristic
+from firmware_py.kinematics.rcmap import RollCentreMap
 from firmware_py.runtime import ControllerCore
 from firmware_py.scheduler import FrameTrigger
-from firmware_py.types import ControllerState
+from firmware_py.types import ControllerState, ControlMode
 
 CONFIG = load_config()
 DB = load_database()
@@ -39,13 +49,23 @@ RECEIVED = sorted(received_frame_ids(DB))
 KNOWN = sorted(received_frame_ids(DB) | sent_frame_ids(DB))
 MESSAGES = {m.frame_id: m for m in DB.messages}
 DECODER = FrameDecoder(DB)
+FAIL_SAFE_A = CONFIG.damper.fail_safe_current_A
+RC_MAP = RollCentreMap.load_default(CONFIG)
 
 S, A, D, I = ControllerState.SAFE, ControllerState.ACTIVE, ControllerState.DEGRADED, ControllerState.INIT
 ALLOWED = {(I, A), (I, D), (I, S), (A, D), (D, A), (A, S), (D, S), (S, A), (S, D)}
+STATES = {int(s): s for s in ControllerState}
+MODES = {int(m) for m in ControlMode}
 
 FAST = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-SLOW = settings(max_examples=100_000, deadline=None,
+SLOW = settings(max_examples=int(os.environ.get("FUZZ_SLOW_EXAMPLES", "100000")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def new_core() -> ControllerCore:
+    """What ``ControllerCore(CONFIG)`` builds (the installed law on the shipped map), fresh for
+    every example; the map holds no state (lookups write into the caller's result)."""
+    return ControllerCore(CONFIG, control_law=ControlLaw(CONFIG, RC_MAP))
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -101,10 +121,42 @@ def raw_frames(draw, timestamps=timestamps):
             draw(st.integers(0, 15)) == 0, draw(st.integers(0, 15)) == 0)
 
 
-# A run of cycles long enough for a timeout (3) or a recovery debounce (50) now and then.
+def _healthy_frame(fid: int, counter: int) -> bytes:
+    """A plausible sample (at rest: struts and rates 0, 1 g up) of an essential frame."""
+    msg = MESSAGES[fid]
+    values = {sig.name: 0 for sig in msg.signals}
+    if "AccelZ" in values:
+        values["AccelZ"] = 9.81
+    values[COUNTER_SIGNAL] = counter
+    data = bytearray(msg.encode(values, scaling=True, padding=False, strict=True))
+    e2e_p01_protect(data, fid, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+    return bytes(data)
+
+
+ESSENTIAL = (STRUT_POS, IMU_ACCEL, IMU_RATE)
+HEALTHY = {fid: [_healthy_frame(fid, c) for c in range(15)] for fid in ESSENTIAL}
+
+
+class HealthySender:
+    """The sensors working: every essential frame once per period with consecutive counters,
+    so the fuzz also runs from ACTIVE (random frames alone almost never satisfy the deadlines
+    and rate limits together, and the controller would rarely leave INIT)."""
+
+    def __init__(self):
+        self.counter = 0
+
+    def period(self, t_s: float) -> list[tuple[int, bytes, float]]:
+        c = self.counter
+        self.counter = (c + 1) % 15
+        return [(fid, HEALTHY[fid][c], t_s + i * P / 8) for i, fid in enumerate(ESSENTIAL)]
+
+
+# A run of cycles long enough for a timeout (3) or a recovery debounce (50) now and then; healthy
+# traffic for as long, so that ACTIVE, DEGRADED and leaving SAFE are reached too.
 def _steps(stamps):
     return st.lists(st.one_of(valid_frames(stamps), raw_frames(stamps), st.just(("cycle",)),
-                              st.sampled_from([4, 12, 55]).map(lambda n: ("cycles", n))),
+                              st.sampled_from([4, 12, 55]).map(lambda n: ("cycles", n)),
+                              st.sampled_from([2, 10, 60]).map(lambda n: ("healthy", n))),
                     min_size=1, max_size=25)
 
 
@@ -116,24 +168,51 @@ trigger_steps = _steps(trigger_timestamps)
 # checks
 # ------------------------------------------------------------------------------------------------
 class OutputChecker:
-    """Every cycle's frames: IDs, length, E2E sequence, decodable, currents in range."""
+    """Every cycle's frames, each on its own: IDs, length, E2E sequence, decodable, currents in
+    range; and the SUSP_STATUS it sent against the rules (runtime.py, CAN_MATRIX.md "State"):
+
+    - State changes from the previous cycle's State only along the transition table, SAFE is
+      left no earlier than the recovery debounce after the cycle that entered it;
+    - outside ACTIVE/DEGRADED, and with ActiveMode SAFE, all four currents are fail-safe;
+    - a frame timeout or a bus error is a SAFE cause (the state stays INIT if never left);
+    - kinematics outside the map is reported only by a running law: DEGRADED, or SAFE.
+    """
 
     def __init__(self):
         self.e2e = E2EReceiver()
+        self.state = I
+        self.safe_since: float | None = None
 
-    def check(self, core: ControllerCore, frames) -> None:
+    def check(self, t_s: float, frames) -> ControllerState:
+        """Checks the frames sent by the cycle at ``t_s``; returns the State they report."""
         assert [fid for fid, _ in frames] == [DAMPER_CMD, SUSP_STATUS]
         for fid, data in frames:
             assert len(data) == 8
             assert self.e2e.check(fid, data).accepted
         cmd = DECODER.decode(DAMPER_CMD, frames[0][1])
-        currents = [cmd[f"Current_{c}"] for c in ("FL", "FR", "RL", "RR")]
-        assert all(DAMPER.current_min_A - 1e-9 <= c <= DAMPER.current_max_A + 1e-9 for c in currents)
+        currents = [cmd["Current_FL"], cmd["Current_FR"], cmd["Current_RL"], cmd["Current_RR"]]
+        for c in currents:
+            assert DAMPER.current_min_A - 1e-9 <= c <= DAMPER.current_max_A + 1e-9, currents
         status = DECODER.decode(SUSP_STATUS, frames[1][1])
-        assert ControllerState(int(status["State"])) == core.state
-        assert int(status["ActiveMode"]) in (0, 1, 2)
-        if core.state != A and core.state != D:
-            assert currents == pytest.approx([CONFIG.damper.fail_safe_current_A] * 4, abs=1e-3)
+        state = STATES[status["State"]]
+        mode = status["ActiveMode"]
+        assert mode in MODES, status
+        previous = self.state
+        if state is not previous:
+            assert (previous, state) in ALLOWED, (t_s, previous, state, status)
+            if previous is S:
+                assert t_s - self.safe_since >= DEBOUNCE - 1e-6, (t_s, self.safe_since, status)
+            if state is S:
+                self.safe_since = t_s
+        self.state = state
+        if (state is not A and state is not D) or mode == int(ControlMode.SAFE):
+            for c in currents:
+                assert abs(c - FAIL_SAFE_A) <= 1e-3, (state, mode, currents)
+        if status["FaultStrutTimeout"] or status["FaultImuTimeout"] or status["FaultBusError"]:
+            assert state is S or state is I, status
+        if status["FaultKinematics"]:
+            assert state is D or state is S, status
+        return state
 
 
 def check_transitions(core: ControllerCore) -> None:
@@ -151,37 +230,57 @@ def check_transitions(core: ControllerCore) -> None:
 
 
 def run_direct(sequence) -> ControllerCore:
-    core = ControllerCore(CONFIG)
+    core = new_core()
     checker = OutputChecker()
+    sender = HealthySender()
     k = 0
     for step in sequence:
         if step[0] == "frame":
             _, fid, data, t, ext, err, rtr = step
             core.on_frame(fid, data, t, is_extended=ext, is_error_frame=err, is_remote=rtr)
+        elif step[0] == "healthy":
+            for _ in range(step[1]):
+                for fid, data, t in sender.period(k * P + P / 4):
+                    core.on_frame(fid, data, t)
+                k += 1
+                assert checker.check(k * P, core.cycle(k * P)) == core.state
         else:
             for _ in range(1 if step[0] == "cycle" else step[1]):
                 k += 1
-                checker.check(core, core.cycle(k * P))
+                assert checker.check(k * P, core.cycle(k * P)) == core.state
     k += 1
-    checker.check(core, core.cycle(k * P))
+    assert checker.check(k * P, core.cycle(k * P)) == core.state
     check_transitions(core)
     return core
 
 
 def run_trigger(sequence) -> ControllerCore:
-    core = ControllerCore(CONFIG)
+    core = new_core()
     trigger = FrameTrigger(core, P)
     checker = OutputChecker()
+    sender = HealthySender()
     horizon = 0.0
     for step in sequence:
         if step[0] == "frame":
             _, fid, data, t, ext, err, rtr = step
             results = trigger.feed(fid, data, t, is_extended=ext, is_error_frame=err, is_remote=rtr)
+        elif step[0] == "healthy":
+            # on the trigger's grid wherever earlier frames have put it
+            start = max(horizon, trigger.next_cycle_time or horizon)
+            results = []
+            for j in range(step[1]):
+                for fid, data, t in sender.period(start + (j - 1) * P + P / 4):
+                    results += trigger.feed(fid, data, t)
+            horizon = start + step[1] * P
+            results += trigger.advance_to(horizon)
         else:
             horizon += P * (1 if step[0] == "cycle" else step[1])
             results = trigger.advance_to(horizon)
-        for _, frames in results:
-            checker.check(core, frames)
+        for t_cycle, frames in results:
+            checker.check(t_cycle, frames)
+        if results:
+            # frames change no state: the batch's last cycle reported the state the core is in
+            assert checker.state == core.state
     check_transitions(core)
     return core
 
@@ -239,7 +338,7 @@ def test_frame_trigger_survives_non_finite_and_absurd_timestamps(first, later):
 def test_silence_after_anything_ends_in_safe(frames, t_last):
     """Whatever came before (including a frame stamped NaN or inf), once the bus stays silent the
     essential frames time out: the controller must be SAFE (or still INIT) within the timeout."""
-    core = ControllerCore(CONFIG)
+    core = new_core()
     for _, fid, data, t, ext, err, rtr in frames:
         core.on_frame(fid, data, t, is_extended=ext, is_error_frame=err, is_remote=rtr)
     timeout = CONFIG.supervision.timeout_cycles * P

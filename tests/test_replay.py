@@ -480,3 +480,12 @@ def test_candump_output_is_byte_identical_to_python_cans_writer(tmp_path, config
     writer.stop()
     assert out.read_bytes() == reference.read_bytes()
     assert isinstance(rp.open_writer(tmp_path / "x.log", 0.0), rp.CandumpFrameWriter)
+
+
+def test_a_blf_shorter_than_its_header_is_one_clear_error(tmp_path, capsys):
+    from firmware_py.replay import main as replay_main
+    short = tmp_path / "killed_logger.blf"
+    short.write_bytes(b"LOGG\x90")
+    assert replay_main([str(short), "-o", str(tmp_path / "out.log")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a BLF file" in err[0]

@@ -107,12 +107,13 @@ class LinkDownBus(can.BusABC):
                                      errno.ENETDOWN)
 
     def _recv_internal(self, timeout):
+        msg = self._node.recv(timeout=0) if not self.link_up.is_set() else self._node.recv(timeout=timeout)
         if not self.link_up.is_set():
-            while self._node.recv(timeout=0) is not None:
-                pass
+            while msg is not None:
+                msg = self._node.recv(timeout=0)
             self.recv_errors += 1
             raise self._network_down("Error receiving")
-        return self._node.recv(timeout=timeout), False
+        return msg, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self.link_up.is_set():
@@ -142,6 +143,8 @@ def test_receive_thread_survives_failing_recv_and_reads_again_after_link_up():
         try:
             bus.link_up.clear()
             down_started = time.monotonic()
+            while bus.recv_errors < 1:
+                time.sleep(0.01)
             peer.send(can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False))  # lost
             while bus.recv_errors < 3:
                 time.sleep(0.01)
@@ -226,22 +229,23 @@ def test_controller_goes_safe_on_link_down_and_recovers_after_the_debounce(tmp_p
     bus = controller_buses[0]
     assert bus.recv_errors >= 1 and runner.receiver.errors == bus.recv_errors
     assert runner.receiver.recoveries >= 1
-    # Every cycle's two frames (and the final fail-safe) either went out and are logged, or failed.
+    # Every cycle's two frames (the fail-safe at shutdown is a cycle too) went out and are
+    # logged, or failed and are not.
     sent = [m for m in can.LogReader(str(log_path)) if m.arbitration_id in (DAMPER_CMD, SUSP_STATUS)]
     assert runner.send_failures == bus.send_errors >= 2
-    assert len(sent) + runner.send_failures == 2 * runner.core.stats.cycles + 1
+    assert len(sent) + runner.send_failures == 2 * runner.core.stats.cycles
     assert any(reason.startswith("receive failed") for reason in runner.core.stats.bus_errors)
     statuses = [decoder.decode(SUSP_STATUS, bytes(m.data)) for m in sent if m.arbitration_id == SUSP_STATUS]
     assert any(s["FaultBusError"] and s["State"] == ControllerState.SAFE for s in statuses)
     assert statuses[-1]["State"] == ControllerState.SAFE      # the fail-safe at shutdown
     assert statuses[-2]["State"] == ControllerState.ACTIVE and not statuses[-2]["FaultBusError"]
-    # ACTIVE -> SAFE on the outage, back to ACTIVE no sooner than the debounce
-    into_safe = [tr for tr in runner.core.transitions if tr.to_state == ControllerState.SAFE]
-    back = [tr for tr in runner.core.transitions if tr.from_state == ControllerState.SAFE
-            and tr.to_state == ControllerState.ACTIVE]
-    outage_start = into_safe[-1]
-    assert outage_start.from_state == ControllerState.ACTIVE and "bus error" in outage_start.cause.lower()
-    assert back[-1].t_s - outage_start.t_s >= debounce - 1e-6
+    # ACTIVE -> SAFE on the outage, back to ACTIVE no sooner than the debounce, SAFE at shutdown
+    outage_start, back, shutdown = runner.core.transitions[-3:]
+    assert (outage_start.from_state, outage_start.to_state) == (ControllerState.ACTIVE, ControllerState.SAFE)
+    assert "bus error: " in outage_start.cause
+    assert (back.from_state, back.to_state) == (ControllerState.SAFE, ControllerState.ACTIVE)
+    assert back.t_s - outage_start.t_s >= debounce - 1e-6
+    assert shutdown.cause == "shutdown (SIGTERM)"
 
 
 def _precompile_plant_for_generic_cpu() -> None:
