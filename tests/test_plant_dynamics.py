@@ -121,7 +121,11 @@ def test_antisymmetric_road_excites_no_heave_in_the_small_amplitude_limit(config
 
 
 def test_road_step_beyond_the_stroke_hits_the_bump_stop(config):
-    plant = VehiclePlant(config, make_step_track(0.30, ramp_m=0.3), speed_kmh=5.0, damper="passive")
+    # A point contact, so the 0.3 m ramp reaches the wheel as the sharp edge it is (a real tire
+    # would round it over its contact patch and the body would partly follow).
+    from dataclasses import replace
+    point_contact = replace(config, suspension=replace(config.suspension, tire_contact_length_m=0.0))
+    plant = VehiclePlant(point_contact, make_step_track(0.30, ramp_m=0.3), speed_kmh=5.0, damper="passive")
     plant.advance(6.0)
     rec = plant.recorder
     bump_travel = plant.params[dyn.P_WBUMP_F]
