@@ -16,6 +16,7 @@ import os
 import queue
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -36,7 +37,7 @@ from hil import vcan_vm
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CHANNEL = "vcan0"
 GENERIC_CPU = {"NUMBA_CPU_NAME": "generic"}
-VM_TIMEOUT_S = 480.0
+VM_TIMEOUT_S = 600.0
 
 
 def _vcan_here() -> bool:
@@ -46,17 +47,282 @@ def _vcan_here() -> bool:
 needs_vcan = pytest.mark.skipif(not _vcan_here(), reason="no vcan0 here (runs inside the vcan VM)")
 
 
+# ------------------------------------------------------------------------------------------------
+# Inside the VM (or on a host with vcan0). Python under TCG is slow (an interpreter start with the
+# controller's imports takes tens of seconds), so the controller processes of the link-down and
+# overrun tests are forked from this already-initialised pytest process and run the same
+# ``firmware_py.runner.main`` as ``python -m firmware_py run``; only the HIL run starts fresh
+# interpreters (hil.processes spawns the controller and the plant).
+# ------------------------------------------------------------------------------------------------
+class _ReadySocket:
+    """A private sd_notify socket: the controller's ``READY=1`` (its bus, log and loop are up)."""
+
+    def __init__(self):
+        self.name = f"@susp-vcan-test-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind("\0" + self.name[1:])
+        self.sock.settimeout(0.5)
+
+    def wait(self, pid: int, timeout_s: float) -> None:
+        give_up = time.monotonic() + timeout_s
+        while time.monotonic() < give_up:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            assert done == 0, f"controller exited early (wait status {status})"
+            try:
+                if b"READY=1" in self.sock.recv(4096).split(b"\n"):
+                    return
+            except socket.timeout:
+                continue
+        raise AssertionError(f"controller not ready after {timeout_s} s")
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _fork_controller(argv: list[str], output: Path, notify_name: str) -> int:
+    """Pid of a child running ``python -m firmware_py run ARGV`` (stdout+stderr to ``output``)."""
+    pid = os.fork()
+    if pid:
+        return pid
+    code = 70
+    try:
+        with open(output, "w") as out:
+            os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+            os.dup2(out.fileno(), 1)
+            os.dup2(out.fileno(), 2)
+            sys.stdout = open(1, "w", buffering=1, closefd=False)
+            sys.stderr = open(2, "w", buffering=1, closefd=False)
+            os.environ["NOTIFY_SOCKET"] = notify_name
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            from firmware_py.runner import main  # noqa: PLC0415
+            code = main(argv)
+    except BaseException:  # noqa: BLE001 - the child must never return into pytest
+        import traceback  # noqa: PLC0415
+        traceback.print_exc()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+def _stop(pid: int, timeout_s: float = 60.0) -> int:
+    """SIGTERM (the controller sends its fail-safe frame and exits); returns the exit status."""
+    os.kill(pid, signal.SIGTERM)
+    give_up = time.monotonic() + timeout_s
+    while time.monotonic() < give_up:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        time.sleep(0.05)
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    raise AssertionError("controller did not exit after SIGTERM")
+
+
+def _wait_exit(pid: int, timeout_s: float) -> int:
+    give_up = time.monotonic() + timeout_s
+    while time.monotonic() < give_up:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        time.sleep(0.05)
+    return _stop(pid)
+
+
+def _ip_link(state: str) -> float:
+    """``ip link set vcan0 up|down``; returns how long the command took (wall seconds)."""
+    started = time.monotonic()
+    subprocess.run(["ip", "link", "set", CHANNEL, state], check=True, timeout=30)
+    return time.monotonic() - started
+
+
+def _open_test_bus() -> can.BusABC:
+    from firmware_py.bus import set_receive_buffer  # noqa: PLC0415
+    bus = can.Bus(interface="socketcan", channel=CHANNEL)
+    set_receive_buffer(bus, load_config().bus.receive_buffer_bytes)
+    return bus
+
+
+class _LockstepSensors:
+    """The test process as a lockstep plant: per cycle k one sensor set (firmware_py.lockstep's
+    order, the demo scenario's plausible values), then the controller's DAMPER_CMD."""
+
+    def __init__(self, bus: can.BusABC, mode: ControlMode, period_s: float):
+        from firmware_py.codec import FrameEncoder  # noqa: PLC0415
+        self.bus = bus
+        self.values = DemoScenario(bus, mode, period_s=period_s, dropout_at_s=math.inf)
+        self.encoder = FrameEncoder()
+        self.decoder = FrameDecoder()
+        # (cycle, SUSP_STATUS): the controller sends a cycle's status right after its command
+        self.statuses: list[tuple[int, dict]] = []
+        self.last_command_k = -1
+        self.commands = 0
+        self.recv_errors = 0        # the kernel reports a link that went down once per socket
+        self.k = 0
+
+    def set_frames(self, k: int) -> list[can.Message]:
+        out = []
+        for name, signals in self.values.frames_at(k):
+            frame_id, data = self.encoder.encode(name, signals)
+            out.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        return out
+
+    def collect(self, until_command: bool, timeout_s: float) -> bool:
+        give_up = time.monotonic() + timeout_s
+        while time.monotonic() < give_up:
+            try:
+                msg = self.bus.recv(timeout=0.05 if not until_command else 0.5)
+            except can.CanError:
+                self.recv_errors += 1
+                continue
+            if msg is None:
+                if not until_command:
+                    return False
+                continue
+            if msg.arbitration_id == SUSP_STATUS:
+                self.statuses.append((self.last_command_k, self.decoder.decode(SUSP_STATUS, bytes(msg.data))))
+            elif msg.arbitration_id == DAMPER_CMD:
+                self.commands += 1
+                self.last_command_k = self.k
+                if until_command:
+                    return True
+        return False
+
+    def run_sets(self, count: int) -> None:
+        for _ in range(count):
+            for msg in self.set_frames(self.k):
+                self.bus.send(msg, timeout=1.0)
+            assert self.collect(until_command=True, timeout_s=30.0), f"no DAMPER_CMD for set {self.k}"
+            self.k += 1
+
+
+def _summary_value(text: str, pattern: str) -> int:
+    import re  # noqa: PLC0415
+    match = re.search(pattern, text)
+    assert match, f"{pattern!r} not in the controller's output:\n{text}"
+    return int(match.group(1))
+
+
 @pytest.mark.socketcan
 @needs_vcan
-def test_lockstep_processes_over_vcan0_lose_nothing_and_log_for_can_utils(tmp_path):
-    from firmware_py.codec import DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ
+@pytest.mark.skipif(os.geteuid() != 0, reason="setting vcan0 down and up needs root")
+def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_debounce(tmp_path):
+    config = load_config()
+    period, debounce = config.runtime.period_s, config.supervision.recovery_debounce_s
+    ready = _ReadySocket()
+    ctrl_log, ctrl_out = tmp_path / "controller.log", tmp_path / "controller.out"
+    pid = _fork_controller(["--interface", "socketcan", "--channel", CHANNEL, "--mode", "sky-ra",
+                            "--trigger", "lockstep", "--log", str(ctrl_log)], ctrl_out, ready.name)
+    link_down_s = None
+    try:
+        ready.wait(pid, timeout_s=120.0)
+        with _open_test_bus() as bus:
+            plant = _LockstepSensors(bus, ControlMode.SKYHOOK_RA, period)
+            before = 40
+            plant.run_sets(before)
+            assert plant.statuses[-1][1]["State"] == ControllerState.ACTIVE, plant.statuses[-1]
+            # Set `before` stays partial: the controller closes it on silence (lockstep rule 3,
+            # 0.5 s) while the link is down, so that cycle's frames cannot be sent.
+            partial = plant.set_frames(before)
+            for msg in partial[:2]:
+                bus.send(msg, timeout=1.0)
+            link_down_s = _ip_link("down")
+            with pytest.raises(can.CanError, match="Network is down"):
+                bus.send(partial[2], timeout=1.0)
+            time.sleep(1.0)
+            _ip_link("up")
+            plant.k = before + 1
+            after = round(debounce / period) + 30
+            plant.run_sets(after)
+            code = _stop(pid)
+            plant.collect(until_command=False, timeout_s=2.0)     # the fail-safe command
+    finally:
+        ready.close()
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
+    output = ctrl_out.read_text()
+    assert code == 0, output
+    assert "Network is down" in output and "receiving again" in output, output
+    assert _summary_value(output, r"receive errors: (\d+)") >= 1
+    failures = _summary_value(output, r"send failures (\d+)")
+    assert failures >= 2, f"the cycle run while the link was down was sent (ip took {link_down_s:.2f} s)"
+    # The controller's own log holds what it received and what it actually sent: the frames the
+    # test could not send and the cycle's frames the controller could not send are not in it.
+    logged = list(can.LogReader(str(ctrl_log)))
+    commands_logged = sum(1 for m in logged if m.arbitration_id == DAMPER_CMD)
+    assert commands_logged == plant.commands == before + after + 1
+    strut_frames = sum(1 for m in logged if m.arbitration_id == 0x110)
+    assert strut_frames == before + 1 + after
+    # After the link is back: FaultBusError and SAFE first, ACTIVE again only after the debounce.
+    after_outage = [(k, s) for k, s in plant.statuses if k > before]
+    first_k, first = after_outage[0]
+    assert first["FaultBusError"] == 1 and first["State"] == ControllerState.SAFE, first
+    active_k = next(k for k, s in after_outage if s["State"] == ControllerState.ACTIVE)
+    assert (active_k - before) * period >= debounce - 1e-9
+    assert all(not s["FaultBusError"] for k, s in after_outage if k >= active_k)
+    print(f"link down: ip link set down took {link_down_s:.3f} s, {failures} frames not sent, "
+          f"ACTIVE again {active_k - before} cycles after the outage began, "
+          f"{plant.recv_errors} receive error(s) at the test's own socket")
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_overruns_are_detected_and_reported_in_susp_status(tmp_path):
+    """Under TCG the guest cannot hold 100 Hz; a real-time claim would be false. What must hold:
+    missed deadlines are counted and reported. A 0.3 s stall (SIGSTOP) forces at least 29."""
+    config = load_config()
+    period = config.runtime.period_s
+    stall_s = 0.3
+    ready = _ReadySocket()
+    ctrl_log, ctrl_out = tmp_path / "clock.log", tmp_path / "clock.out"
+    pid = _fork_controller(["--interface", "socketcan", "--channel", CHANNEL, "--mode", "sky-ra",
+                            "--trigger", "clock", "--scenario", "demo", "--duration", "2.0",
+                            "--log", str(ctrl_log)], ctrl_out, ready.name)
+    try:
+        ready.wait(pid, timeout_s=120.0)
+        time.sleep(0.8)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(stall_s)
+        os.kill(pid, signal.SIGCONT)
+        code = _wait_exit(pid, timeout_s=60.0)
+    finally:
+        ready.close()
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
+    output = ctrl_out.read_text()
+    assert code == 0, output
+    decoder = FrameDecoder()
+    statuses = [decoder.decode(SUSP_STATUS, bytes(m.data)) for m in can.LogReader(str(ctrl_log))
+                if m.arbitration_id == SUSP_STATUS]
+    counts = [s["OverrunCount"] for s in statuses]
+    assert counts == sorted(counts)                           # saturating counter, never back
+    overruns = _summary_value(output, r"overruns (\d+)")
+    assert counts[-1] == min(overruns, 0xFFFF)
+    assert counts[-1] >= math.floor(stall_s / period) - 1, output
+    assert any(s["FaultOverrun"] for s in statuses)
+    print(f"clock trigger in this machine: {overruns} deadlines missed in 2 s "
+          f"(at least {math.floor(stall_s / period) - 1} from the {stall_s} s stall)")
+
+
+@pytest.mark.socketcan
+@needs_vcan
+def test_lockstep_processes_over_vcan0_lose_nothing_and_log_for_can_utils(tmp_path, monkeypatch):
+    from firmware_py.codec import IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ  # noqa: PLC0415
+    from hil.harness import run_closed_loop  # noqa: PLC0415
     out = tmp_path / "run"
-    duration = 2.0
-    run = subprocess.run([sys.executable, "-m", "hil", "run", "--bus", "socketcan", "--channel", CHANNEL,
-                          "--controller", "sky-ra", "--track", "iso-smooth", "--duration", repr(duration),
-                          "--out", str(out)], capture_output=True, text=True, timeout=400)
-    assert run.returncode == 0, run.stdout + run.stderr + (out / "processes.log").read_text()
-    metrics = json.loads((out / "metrics.json").read_text())
+    duration = 1.0
+    # The plant (a fresh interpreter) reports numba cache hits and misses on its stdout.
+    monkeypatch.setenv("NUMBA_DEBUG_CACHE", "1")
+    metrics = run_closed_loop(load_config(), "sky-ra", "iso-smooth", None, duration, 1, bus="socketcan",
+                              channel=CHANNEL, out_dir=out, write_report=False)
+    processes_log = (out / "processes.log").read_text()
     n = round(duration / 0.01)
     plant = metrics["processes"]["plant"]
     assert plant["cycles"] == n and plant["command_timeouts"] == 0, metrics["processes"]
@@ -71,6 +337,12 @@ def test_lockstep_processes_over_vcan0_lose_nothing_and_log_for_can_utils(tmp_pa
     commands = [m for m in can.LogReader(str(out / "can.log")) if m.arbitration_id == DAMPER_CMD]
     assert len(commands) == n + 1                  # one per cycle and the fail-safe at shutdown
     assert metrics["states"].get("ACTIVE", 0.0) > 0.99
+    # The plant's numba kernels came from the cache the host compiled for the generic CPU.
+    if os.environ.get(vcan_vm.IN_VM_ENV) == "1":
+        assert "data loaded from" in processes_log and "data saved to" not in processes_log, processes_log
+    wall = json.loads((out / "timing_wallclock.json").read_text())
+    print(f"HIL over vcan0: controller ready {wall.get('controller_ready_s')} s, "
+          f"plant warm-up {wall.get('plant_warm_up_s')} s")
     # can-utils reads the capture (candump -L format): log2asc converts every frame
     if shutil.which("log2asc"):
         asc = tmp_path / "can.asc"
@@ -249,17 +521,24 @@ def test_controller_goes_safe_on_link_down_and_recovers_after_the_debounce(tmp_p
 
 
 def _precompile_plant_for_generic_cpu() -> None:
-    """One short plant run on the host with the guest's numba target, so the guest loads the
-    kernels from the shared cache instead of compiling them under emulation."""
-    probe = ("from firmware_py.config import load_config; from plant_sim.tracks import make_track; "
-             "from plant_sim.vehicle import VehiclePlant; c = load_config(); "
-             "p = VehiclePlant(c, make_track('iso-smooth', 1, 10.0), 10.0, 1); p.sensor_frames(0.0); p.advance(0.05)")
+    """The plant's own warm-up (every kernel its run uses) on the host with the guest's numba
+    target, so the guest loads the kernels from the shared cache instead of compiling them under
+    emulation (the HIL test checks the cache hits)."""
+    probe = ("from firmware_py.config import load_config; from firmware_py.types import ControlMode; "
+             "from plant_sim.tracks import make_track; from plant_sim.vehicle import VehiclePlant; "
+             "from plant_sim.__main__ import _warm_up; c = load_config(); t = make_track('iso-smooth', 1, None); "
+             "_warm_up(VehiclePlant(c, t, t.speed_kmh, 1, damper='semi-active', mode_request=ControlMode.SKYHOOK_RA))")
     subprocess.run([sys.executable, "-c", probe], cwd=REPO_ROOT, env=dict(os.environ, **GENERIC_CPU),
                    check=True, timeout=600)
 
 
-# Opt-in until its guest run fits the CI budget: the first measured run (with a second VM
-# competing for the host's two CPUs) did not finish within VM_TIMEOUT_S.
+# The guest runs one pytest process; inside it only the HIL run starts fresh interpreters.
+# Plugins are not auto-loaded there (hypothesis, pytest-cov: seconds of import each under TCG,
+# and not used by these tests), and coverage's subprocess hook is switched off (the host's
+# PYTEST_ADDOPTS/COVERAGE_* would otherwise measure the guest processes and write data files
+# into the shared tree).
+GUEST_ENV = dict(GENERIC_CPU, PYTEST_ADDOPTS="", PYTEST_DISABLE_PLUGIN_AUTOLOAD="1",
+                 COVERAGE_PROCESS_START="", COVERAGE_PROCESS_CONFIG="")
 OPT_IN_ENV = "SUSP_HIL_VM"
 
 
@@ -272,15 +551,14 @@ def test_socketcan_suite_in_vm():
     _precompile_plant_for_generic_cpu()
     scratch = Path(tempfile.mkdtemp(prefix=".vcan-hil-", dir=REPO_ROOT))
     try:
-        # No coverage or other host pytest options inside: they would slow the guest down and
-        # apply thresholds meant for the whole suite to this subset.
-        env = dict(GENERIC_CPU, PYTEST_ADDOPTS="", TMPDIR=str(scratch))
-        result = vcan_vm.run_in_vm([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "socketcan",
-                                    "tests/test_socketcan_hil.py"], timeout_s=VM_TIMEOUT_S, workdir=REPO_ROOT,
-                                   memory_mib=1024, env=env)
+        env = dict(GUEST_ENV, TMPDIR=str(scratch))
+        result = vcan_vm.run_in_vm([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
+                                    "--durations=0", "-m", "socketcan", "tests/test_socketcan_hil.py"],
+                                   timeout_s=VM_TIMEOUT_S, workdir=REPO_ROOT, memory_mib=1024, env=env)
         report = f"status={result.status} rc={result.returncode} {result.detail}\n{result.output}"
         assert result.status == "ok" and result.returncode == 0, report
-        assert " passed" in result.output and "skipped" not in result.output, report
+        assert "3 passed" in result.output and "skipped" not in result.output, report
+        print(result.output)
         print(f"vcan VM HIL: boot {result.boot_s:.1f} s, total {result.total_s:.1f} s")
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
