@@ -130,11 +130,34 @@ def _wait_exit(pid: int, timeout_s: float) -> int:
     return _stop(pid)
 
 
-def _ip_link(state: str) -> float:
-    """``ip link set vcan0 up|down``; returns how long the command took (wall seconds)."""
-    started = time.monotonic()
-    subprocess.run(["ip", "link", "set", CHANNEL, state], check=True, timeout=30)
-    return time.monotonic() - started
+class _IpLink:
+    """``ip link set vcan0 up|down`` through one ``ip -batch -`` started beforehand: under TCG a
+    fresh ``ip`` takes a tenth of a second or more to start, longer than some windows here."""
+
+    IFF_UP = 0x1
+
+    def __init__(self):
+        self.process = subprocess.Popen(["ip", "-force", "-batch", "-"], stdin=subprocess.PIPE, text=True)
+
+    @staticmethod
+    def is_up() -> bool:
+        return bool(int(Path(f"/sys/class/net/{CHANNEL}/flags").read_text(), 16) & _IpLink.IFF_UP)
+
+    def set(self, state: str, timeout_s: float = 30.0) -> float:
+        """Returns the wall seconds until the kernel shows the new state."""
+        started = time.monotonic()
+        self.process.stdin.write(f"link set {CHANNEL} {state}\n")
+        self.process.stdin.flush()
+        while self.is_up() != (state == "up"):
+            assert time.monotonic() - started < timeout_s, f"{CHANNEL} not {state} after {timeout_s} s"
+            time.sleep(0.001)
+        return time.monotonic() - started
+
+    def close(self) -> None:
+        self.process.stdin.close()
+        self.process.wait(timeout=30)
+        if not self.is_up():
+            subprocess.run(["ip", "link", "set", CHANNEL, "up"], check=True, timeout=30)
 
 
 def _open_test_bus() -> can.BusABC:
@@ -215,6 +238,7 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
     pid = _fork_controller(["--interface", "socketcan", "--channel", CHANNEL, "--mode", "sky-ra",
                             "--trigger", "lockstep", "--log", str(ctrl_log)], ctrl_out, ready.name)
     link_down_s = None
+    ip_link = _IpLink()
     try:
         ready.wait(pid, timeout_s=120.0)
         with _open_test_bus() as bus:
@@ -227,18 +251,20 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
             partial = plant.set_frames(before)
             for msg in partial[:2]:
                 bus.send(msg, timeout=1.0)
-            link_down_s = _ip_link("down")
+            time.sleep(0.1)      # in the controller's socket queue (kept there when the link goes down)
+            link_down_s = ip_link.set("down")
             with pytest.raises(can.CanError, match="Network is down"):
                 bus.send(partial[2], timeout=1.0)
             time.sleep(1.0)
-            _ip_link("up")
+            ip_link.set("up")
             plant.k = before + 1
             after = round(debounce / period) + 30
             plant.run_sets(after)
-            code = _stop(pid)
+                code = _stop(pid)
             plant.collect(until_command=False, timeout_s=2.0)     # the fail-safe command
     finally:
         ready.close()
+        ip_link.close()
         try:
             os.kill(pid, signal.SIGKILL)
             os.waitpid(pid, 0)
@@ -249,7 +275,7 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
     assert "Network is down" in output and "receiving again" in output, output
     assert _summary_value(output, r"receive errors: (\d+)") >= 1
     failures = _summary_value(output, r"send failures (\d+)")
-    assert failures >= 2, f"the cycle run while the link was down was sent (ip took {link_down_s:.2f} s)"
+    assert failures >= 2, f"the cycle run while the link was down was sent (down after {link_down_s:.3f} s)"
     # The controller's own log holds what it received and what it actually sent: the frames the
     # test could not send and the cycle's frames the controller could not send are not in it.
     logged = list(can.LogReader(str(ctrl_log)))
@@ -264,7 +290,7 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
     active_k = next(k for k, s in after_outage if s["State"] == ControllerState.ACTIVE)
     assert (active_k - before) * period >= debounce - 1e-9
     assert all(not s["FaultBusError"] for k, s in after_outage if k >= active_k)
-    print(f"link down: ip link set down took {link_down_s:.3f} s, {failures} frames not sent, "
+    print(f"link down: vcan0 down {link_down_s * 1e3:.1f} ms after the command, {failures} frames not sent, "
           f"ACTIVE again {active_k - before} cycles after the outage began, "
           f"{plant.recv_errors} receive error(s) at the test's own socket")
 
