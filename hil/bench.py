@@ -383,6 +383,14 @@ def _send_frames(bus, frames, clock):
     return t_cmd
 
 
+def _receive_into(core, msg, clock) -> float:
+    """Hands one frame to the core as the runner does; returns its reception time."""
+    stamp = clock()
+    core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, is_extended=msg.is_extended_id,
+                  is_error_frame=msg.is_error_frame, is_remote=msg.is_remote_frame)
+    return stamp
+
+
 def bench_clock_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict:
     """The runtime's ClockTrigger running ControllerCore over the virtual bus."""
     from firmware_py.runtime import ControllerCore  # noqa: PLC0415
@@ -407,9 +415,7 @@ def bench_clock_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
             msg = ctrl_bus.recv(timeout=remaining)
             if msg is None:
                 return
-            stamp = clock()
-            core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, is_extended=msg.is_extended_id,
-                          is_error_frame=msg.is_error_frame, is_remote=msg.is_remote_frame)
+            stamp = _receive_into(core, msg, clock)
             if msg.arbitration_id in sensor_ids:
                 state["last_rx"] = stamp
 
@@ -470,9 +476,7 @@ def bench_naive_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
                 msg = ctrl_bus.recv(timeout=0.0)
                 if msg is None:
                     break
-                stamp = clock()
-                core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, is_extended=msg.is_extended_id,
-                              is_error_frame=msg.is_error_frame, is_remote=msg.is_remote_frame)
+                stamp = _receive_into(core, msg, clock)
                 if msg.arbitration_id in sensor_ids:
                     last = stamp
             call_start[i] = t_call = clock()

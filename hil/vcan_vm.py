@@ -45,6 +45,17 @@ How it works
   ``SUSP_VCAN_VM_KVM=1`` selects KVM where it works.
 * Under TCG, Python in the guest is slow: give receiving sockets a large
   buffer (``SO_RCVBUFFORCE``, 4 MB) or bursts overflow the default queue.
+  Interpreter starts dominate a run (measured on an idle 2-core host:
+  ``python -c pass`` ~3 s, the controller's imports ~11 s, pytest with its
+  plugins tens of seconds; two to three times that while the host is busy),
+  so run one pytest process, set ``PYTEST_DISABLE_PLUGIN_AUTOLOAD=1``, blank
+  ``COVERAGE_PROCESS_START``/``COVERAGE_PROCESS_CONFIG`` (the host's coverage
+  hook would otherwise follow CMD's subprocesses), and fork helpers from an
+  initialised process rather than starting fresh interpreters.
+* Numba: the guest CPU (``-cpu max``) is not the host's, so a kernel cache
+  compiled on the host only matches when both sides use
+  ``NUMBA_CPU_NAME=generic`` (numba then also drops the host's feature flags);
+  ``NUMBA_DEBUG_CACHE=1`` shows the hits (``data loaded from``).
 
 Cache
 -----

@@ -1,11 +1,21 @@
-"""HIL over a real Linux SocketCAN stack (vcan0): plant and controller as separate processes.
+"""HIL over a real Linux SocketCAN stack (vcan0), and the runner's recovery from a link that
+goes down.
 
 The ``socketcan``-marked tests need a vcan0: inside the qemu VM of ``hil.vcan_vm``
-(``SUSP_IN_VCAN_VM=1``) or on a host whose kernel has one (``native_vcan_available``); elsewhere
-they skip. ``test_socketcan_suite_in_vm`` (host side, not marked) boots the VM once and runs
-them there. The plant's numba kernels are cached in ``plant_sim/__pycache__``, which the guest
-shares; the guest CPU under TCG is not the host's, so both sides compile for
-``NUMBA_CPU_NAME=generic`` (the host first, so the guest only loads the cache).
+(``SUSP_IN_VCAN_VM=1``) or on a host whose kernel has one (``native_vcan_available``; the
+link-down test also needs root); elsewhere they skip. They check: plant and controller as
+separate processes in lockstep lose no frame and leave a capture can-utils and python-can read;
+``ip link set vcan0 down`` mid-run is FaultBusError/SAFE once the link is back and ACTIVE again
+after the recovery debounce; missed real-time deadlines are counted in SUSP_STATUS.
+
+``test_socketcan_suite_in_vm`` (host side, not marked) boots the VM once and runs them there in
+one pytest process (about 170 s on an idle 2-core host under TCG; ``SUSP_HIL_VM=0`` skips it).
+The plant's numba kernels are cached in ``plant_sim/__pycache__``, which the guest shares; the
+guest CPU under TCG is not the host's, so both sides compile for ``NUMBA_CPU_NAME=generic`` (the
+host first, so the guest only loads the cache: the HIL test checks numba's cache log).
+
+The host-side tests at the end run the runner on ``LinkDownBus``, a python-can bus whose recv
+and send fail with ENETDOWN while its link is down.
 """
 from __future__ import annotations
 
@@ -260,7 +270,7 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
             plant.k = before + 1
             after = round(debounce / period) + 30
             plant.run_sets(after)
-                code = _stop(pid)
+            code = _stop(pid)
             plant.collect(until_command=False, timeout_s=2.0)     # the fail-safe command
     finally:
         ready.close()
@@ -565,12 +575,12 @@ def _precompile_plant_for_generic_cpu() -> None:
 # into the shared tree).
 GUEST_ENV = dict(GENERIC_CPU, PYTEST_ADDOPTS="", PYTEST_DISABLE_PLUGIN_AUTOLOAD="1",
                  COVERAGE_PROCESS_START="", COVERAGE_PROCESS_CONFIG="")
-OPT_IN_ENV = "SUSP_HIL_VM"
+SKIP_ENV = "SUSP_HIL_VM"
 
 
 def test_socketcan_suite_in_vm():
-    if os.environ.get(OPT_IN_ENV) != "1":
-        pytest.skip(f"set {OPT_IN_ENV}=1 to boot the vcan VM for the HIL process tests")
+    if os.environ.get(SKIP_ENV) == "0":
+        pytest.skip(f"{SKIP_ENV}=0: the vcan VM HIL run is switched off")
     available, reason = vcan_vm.vm_available()
     if not available:
         pytest.skip(reason)
