@@ -47,8 +47,8 @@ from dataclasses import dataclass, field
 
 from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
                                SUSP_STATUS, E2EStatus, FrameEncoder, load_database)
-from firmware_py.supervision import (ACCEL_SIGNALS, RATE_SIGNALS, STRUT_SIGNALS,
-                                     DebouncedValidity, Supervisor)
+from firmware_py.supervision import (ACCEL_SIGNALS, DEADLINE_TOLERANCE_S, RATE_SIGNALS,
+                                     STRUT_SIGNALS, DebouncedValidity, Supervisor)
 from firmware_py.types import CORNERS, ControllerState, ControlMode, SupervisedInputs
 
 log = logging.getLogger("firmware_py.runtime")
@@ -198,6 +198,8 @@ class ControllerCore:
         self._strut_monitors = tuple(sup.signals[n] for n in STRUT_SIGNALS)
         self._imu_monitors = tuple(sup.signals[n] for n in ACCEL_SIGNALS + RATE_SIGNALS)
         self._essential_frames = tuple(sup.frames[f] for f in (STRUT_POS, IMU_ACCEL, IMU_RATE))
+        self._all_frames = tuple(sup.frames.values())
+        self._all_monitors = tuple(sup.signals.values())
         self._strut_valid = [False, False, False, False]
         self._inputs_buffer = SupervisedInputs(t_s=0.0)
         self._fail_safe_currents = (self.fail_safe_current_A,) * 4
@@ -244,7 +246,7 @@ class ControllerCore:
             stats.frames_accepted[frame_id] += 1
             if frame_id == SUSP_MODE_REQ:
                 self._on_mode_request(timestamp)
-            else:
+            elif self.supervisor.sample_faults:
                 for m in self.supervisor.monitors_of(frame_id):
                     if m.fault is not None:
                         stats.plausibility[m.fault.value] += 1
@@ -296,8 +298,14 @@ class ControllerCore:
         self._update_mode(t_s)
 
         strut_valid = self._strut_valid
-        for j, m in enumerate(self._strut_monitors):
-            strut_valid[j] = m.raw is not None and m.validity.valid(t_s)
+        j = 0
+        for m in self._strut_monitors:
+            validity = m.validity
+            # DebouncedValidity.valid, inline (the expression must stay the same float-wise)
+            strut_valid[j] = (m.raw is not None and validity.ok_now
+                              and (t_s - validity.last_fault_t)
+                              >= validity.debounce_s - DEADLINE_TOLERANCE_S)
+            j += 1
         imu_ok_now = True
         for m in self._imu_monitors:
             if m.raw is None or m.fault is not None:
@@ -472,16 +480,21 @@ class ControllerCore:
 
     def _input_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
         causes = []
+        # DebouncedValidity.valid inline: "ok_now and (t - last fault) >= debounce - tolerance"
         for frame in self._essential_frames:
             if frame.last_accepted_t is None:
                 causes.append(f"{frame.name} not received")
                 continue
-            if not frame.deadline.valid(t_s):
+            v = frame.deadline
+            if not (v.ok_now and (t_s - v.last_fault_t) >= v.debounce_s - DEADLINE_TOLERANCE_S):
                 causes.append(f"{frame.name} lost" if frame.lost else f"{frame.name} recovering")
-            if not frame.e2e.valid(t_s):
+            v = frame.e2e
+            if not (v.ok_now and (t_s - v.last_fault_t) >= v.debounce_s - DEADLINE_TOLERANCE_S):
                 causes.append(f"{frame.name} E2E errors persisting")
         for m in self._imu_monitors:
-            if m.raw is not None and not m.validity.valid(t_s):
+            v = m.validity
+            if m.raw is not None and not (
+                    v.ok_now and (t_s - v.last_fault_t) >= v.debounce_s - DEADLINE_TOLERANCE_S):
                 causes.append(self._signal_cause(m.name))
         if not (strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]):
             invalid = [i for i, ok in enumerate(strut_valid) if not ok]
@@ -562,11 +575,21 @@ class ControllerCore:
             flags |= _F_STRUT_TIMEOUT
         if frames[IMU_ACCEL].lost or frames[IMU_RATE].lost:
             flags |= _F_IMU_TIMEOUT
-        if sup.e2e_error_present():
-            flags |= _F_E2E
-        mode_raw = sup.mode_request()
-        if sup.any_implausible() or (mode_raw is not None and mode_raw not in _MODE_BY_VALUE):
+        for frame in self._all_frames:
+            if frame.window_errors:
+                flags |= _F_E2E
+                break
+        mode_frame = frames[SUSP_MODE_REQ]
+        # Supervisor.mode_request(), inline
+        mode_raw = (None if mode_frame.last_accepted_t is None or mode_frame.lost
+                    else sup.mode_req_raw)
+        if mode_raw is not None and mode_raw not in _MODE_BY_VALUE:
             flags |= _F_RANGE
+        else:
+            for m in self._all_monitors:
+                if m.fault is not None:
+                    flags |= _F_RANGE
+                    break
         if self._overrun_times:
             flags |= _F_OVERRUN
         if not self._bus.valid(t_s):

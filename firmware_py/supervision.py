@@ -188,7 +188,15 @@ class Supervisor:
                 self.signals[sig.name] = monitor
                 monitors.append(monitor)
             self._by_frame[frame_id] = monitors
+        # Per frame: (monitor, field index, index in raw, scale, offset, saturation low/high,
+        # limit, rate_max), the constants _check_samples needs, resolved once.
+        self._checks_by_frame = {
+            frame_id: tuple((m, m.field_index, m.index, m.scale, m.offset, m.saturation_low,
+                             m.saturation_high, m.limit, m.rate_max) for m in monitors)
+            for frame_id, monitors in self._by_frame.items()}
         self._stuck_checked = [m for m in self.signals.values() if m.stuck_checked]
+        # Whether the latest sensor frame's samples had any plausibility fault.
+        self.sample_faults = False
         self.raw: list[int | None] = [None] * len(self.signals)
         self.mode_msg = self.db.get_message_by_frame_id(SUSP_MODE_REQ)
         self._mode_codec = self.codecs[SUSP_MODE_REQ]
@@ -216,7 +224,17 @@ class Supervisor:
             timestamp = self._deadline_t
         status = self.e2e.check(frame_id, data)
         accepted = status is _OK or status is _INITIAL
-        self._e2e_window(frame, not accepted, timestamp)
+        # E2E window: too many errors among the latest frames of this ID fault it.
+        window = frame.window
+        if len(window) == window.maxlen and window[0]:
+            frame.window_errors -= 1
+        window.append(not accepted)
+        if not accepted:
+            frame.window_errors += 1
+        if frame.window_errors > self._e2e_errors_max:
+            frame.e2e.fault(timestamp)
+        else:
+            frame.e2e.ok_now = True
         if not accepted:
             frame.rejected += 1
             return status
@@ -241,87 +259,89 @@ class Supervisor:
         self._check_samples(frame_id, self._by_frame[frame_id], raws, dt, timestamp)
         return status
 
-    def _e2e_window(self, frame: FrameMonitor, error: bool, t_s: float) -> None:
-        window = frame.window
-        if len(window) == window.maxlen and window[0]:
-            frame.window_errors -= 1
-        window.append(error)
-        if error:
-            frame.window_errors += 1
-        if frame.window_errors > self._e2e_errors_max:
-            frame.e2e.fault(t_s)
-        else:
-            frame.e2e.clear()
-
     def _check_samples(self, frame_id: int, monitors: list[SignalMonitor], raws: tuple,
                        dt: float | None, t_s: float) -> None:
         all_raws = self.raw
         any_changed = False
-        for m in monitors:
-            raw = raws[m.field_index]
-            physical = raw * m.scale + m.offset
-            previous_raw, previous_physical = m.raw, m.physical
+        faulted = False
+        # The per-signal constants come from one precomputed tuple per frame: attribute lookups
+        # on the monitors are a large part of this function's cost.
+        for (m, field_index, index, scale, offset, saturation_low, saturation_high, limit,
+             rate_max) in self._checks_by_frame[frame_id]:
+            raw = raws[field_index]
+            physical = raw * scale + offset
+            previous_raw = m.raw
+            previous_physical = m.physical
             m.raw = raw
             m.physical = physical
-            all_raws[m.index] = raw
+            all_raws[index] = raw
             if raw == previous_raw:
                 m.same_count += 1
                 m.changed = False
             else:
                 m.same_count = 1
                 m.changed = any_changed = True
-            if raw <= m.saturation_low or raw >= m.saturation_high:
+            if raw <= saturation_low or raw >= saturation_high:
                 m.fault = _SATURATION
-            elif physical > m.limit or -physical > m.limit:
+                faulted = True
+            elif physical > limit or -physical > limit:
                 m.fault = _RANGE
+                faulted = True
             elif dt is not None and previous_raw is not None and (
-                    physical - previous_physical > m.rate_max * dt
-                    or previous_physical - physical > m.rate_max * dt):
+                    physical - previous_physical > rate_max * dt
+                    or previous_physical - physical > rate_max * dt):
                 m.fault = _RATE
+                faulted = True
             else:
                 m.fault = None
-        # A new run snapshots everybody (one snapshot shared by this frame's new runs: it is
-        # only read); a signal whose run goes on checks whether the others of this frame (the
-        # only raws that changed now) moved far enough from its snapshot.
+        # A frame whose raws all repeat cannot complete anybody's motion, so the stuck
+        # bookkeeping is skipped: a signal still waiting for motion began its run either after
+        # this frame's previous sample (its snapshot holds these very raws) or before it (and
+        # that sample, with these raws, was already checked against the same snapshot).
         if any_changed:
+            # A new run snapshots everybody (one snapshot shared by this frame's new runs: it is
+            # only read); a signal whose run goes on checks whether the others of this frame
+            # (the only raws that changed now) moved far enough from its snapshot.
             snapshot = list(all_raws)
             for m in monitors:
                 if m.changed:
                     m.run_reference = snapshot
                     m.others_moved = False
-        motion_min = self._stuck_motion_min
-        # Signals whose runs began together share one snapshot (and sit next to each other in
-        # _stuck_checked): which of this frame's signals moved from it is worked out once.
-        reference = movers = None
-        for s in self._stuck_checked:
-            if s.others_moved or s.raw is None or (s.changed and s.frame_id == frame_id):
-                continue
-            ref = s.run_reference
-            if ref is not reference:
-                reference = ref
-                movers = []
-                for m in monitors:
-                    before = ref[m.index]
-                    if before is not None:
-                        moved = m.raw - before
-                        if moved >= motion_min or -moved >= motion_min:
-                            movers.append(m)
-            if movers and (len(movers) > 1 or movers[0] is not s):
-                s.others_moved = True
+            motion_min = self._stuck_motion_min
+            # Signals whose runs began together share one snapshot (and sit next to each other
+            # in _stuck_checked): which of this frame's signals moved from it is worked out once.
+            reference = movers = None
+            for s in self._stuck_checked:
+                if s.others_moved or s.raw is None or (s.changed and s.frame_id == frame_id):
+                    continue
+                ref = s.run_reference
+                if ref is not reference:
+                    reference = ref
+                    movers = []
+                    for m in monitors:
+                        before = ref[m.index]
+                        if before is not None:
+                            moved = m.raw - before
+                            if moved >= motion_min or -moved >= motion_min:
+                                movers.append(m)
+                if movers and (len(movers) > 1 or movers[0] is not s):
+                    s.others_moved = True
         stuck_cycles = self._stuck_cycles
         for m in monitors:
             fault = m.fault
-            if (fault is None and m.stuck_checked and m.others_moved
-                    and m.same_count >= stuck_cycles):
-                fault = m.fault = _STUCK
             if fault is None:
-                m.validity.ok_now = True
-                m.last_plausible = m.physical
-            else:
-                m.validity.fault(t_s)
-                key = (m.name, fault.value)
-                counts = self.plausibility_counts
-                counts[key] = counts.get(key, 0) + 1
+                if m.same_count >= stuck_cycles and m.others_moved and m.stuck_checked:
+                    fault = m.fault = _STUCK
+                    faulted = True
+                else:
+                    m.validity.ok_now = True
+                    m.last_plausible = m.physical
+                    continue
+            m.validity.fault(t_s)
+            key = (m.name, fault.value)
+            counts = self.plausibility_counts
+            counts[key] = counts.get(key, 0) + 1
+        self.sample_faults = faulted
 
     # ----------------------------------------------------------------------------------------
     # per cycle

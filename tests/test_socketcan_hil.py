@@ -481,6 +481,26 @@ def test_receive_thread_survives_failing_recv_and_reads_again_after_link_up():
     assert bus.recv_errors <= _max_errors_with_backoff(receiver, down_s + receiver.backoff_max_s)
 
 
+def test_demo_scenario_keeps_its_schedule_through_a_link_down():
+    channel = f"linkdown-demo-{uuid.uuid4().hex}"
+    with LinkDownBus(channel) as bus, can.Bus(interface="virtual", channel=channel) as controller_side:
+        scenario = DemoScenario(bus, ControlMode.SKYHOOK_RA, dropout_at_s=math.inf)
+        bus.link_up.clear()
+        scenario.start()
+        try:
+            while bus.send_errors < 6:
+                time.sleep(0.01)
+            assert scenario.is_alive() and scenario.sent == 0
+            bus.link_up.set()
+            arrived = controller_side.recv(timeout=5.0)
+        finally:
+            scenario.stop_event.set()
+            scenario.join(timeout=2)
+    assert arrived is not None and scenario.sent > 0
+    assert scenario.send_failures == bus.send_errors >= 6
+    assert isinstance(scenario.error, can.CanOperationError)
+
+
 def test_controller_goes_safe_on_link_down_and_recovers_after_the_debounce(tmp_path):
     config = load_config()
     debounce = config.supervision.recovery_debounce_s
