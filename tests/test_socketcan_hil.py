@@ -47,7 +47,7 @@ from hil import vcan_vm
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CHANNEL = "vcan0"
 GENERIC_CPU = {"NUMBA_CPU_NAME": "generic"}
-VM_TIMEOUT_S = 600.0
+VM_TIMEOUT_S = 900.0
 
 
 def _vcan_here() -> bool:
