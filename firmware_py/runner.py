@@ -489,11 +489,15 @@ class Runner:
                 results = trigger.advance_to(time.time() - period)
             else:
                 results = self.handle_received(stamp, msg)
-            for _, frames in results:
-                self.watchdog.cycle_completed()
-                self.send(frames, time.time())
-            self.watchdog.poll()
-            self.poll_bus_state(time.monotonic())
+            self.complete_cycles(results)
+
+    def complete_cycles(self, results) -> None:
+        """Sends what the triggered cycles produced and keeps the watchdog and bus state current."""
+        for _, frames in results:
+            self.watchdog.cycle_completed()
+            self.send(frames, time.time())
+        self.watchdog.poll()
+        self.poll_bus_state(time.monotonic())
 
     def _run_lockstep(self, receiver: ReceiveQueue) -> None:
         from firmware_py.lockstep import LockstepTrigger  # noqa: PLC0415
@@ -507,11 +511,7 @@ class Runner:
                 results = trigger.poll()
             else:
                 results = self.handle_received(stamp, msg)
-            for _, frames in results:
-                self.watchdog.cycle_completed()
-                self.send(frames, time.time())
-            self.watchdog.poll()
-            self.poll_bus_state(time.monotonic())
+            self.complete_cycles(results)
             if self.args.duration is not None and trigger.now_s >= self.args.duration - 1e-9:
                 break
 
