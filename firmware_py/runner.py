@@ -334,6 +334,8 @@ class Runner:
         self._next_bus_state_poll = now_mono + BUS_STATE_POLL_S
         try:
             state = self.bus.state
+        # python-can backends that cannot report a bus state raise NotImplementedError from
+        # the property: that is the backend's answer, not unfinished code here.
         except (can.CanError, NotImplementedError, AttributeError, OSError) as exc:
             self._bus_state_pollable = False
             log.info("bus state not available from this backend (%s): not polled", exc)
