@@ -11,7 +11,9 @@ modules (the suspension geometry) are plugged in the same way.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -268,8 +270,13 @@ def _convert(key: str, value: Any, tp: Any, meta: Mapping) -> Any:
     raise TypeError(f"unsupported schema type for {key}: {tp}")  # a programming error, not input
 
 
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
 def build_section(cls: type, values: Mapping, prefix: str) -> Any:
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     for k in values:
         if k not in names:
@@ -302,8 +309,14 @@ def _merge(base: dict, over: Mapping, prefix: str = "") -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def default_config_text() -> str:
     return resources.files("firmware_py.data").joinpath(DEFAULT_CONFIG_RESOURCE).read_text("utf-8")
+
+
+@functools.lru_cache(maxsize=1)
+def _default_tables() -> dict:
+    return _parse_toml(default_config_text(), "<defaults>")
 
 
 def _parse_toml(text: str, source: str) -> dict:
@@ -314,7 +327,7 @@ def _parse_toml(text: str, source: str) -> dict:
 
 
 def _section_types() -> dict[str, type]:
-    hints = typing.get_type_hints(Config)
+    hints = _type_hints(Config)
     sections = {f.name: hints[f.name] for f in dataclasses.fields(Config)
                 if dataclasses.is_dataclass(hints[f.name])}
     geometry = _geometry_section()
@@ -326,8 +339,8 @@ def _section_types() -> dict[str, type]:
 
 def load_config(path: str | Path | None = None, overrides: Mapping | None = None) -> Config:
     """Load defaults, merge the user's file and ``overrides`` over them, validate everything."""
-    raw = _parse_toml(default_config_text(), "<defaults>")
-    text_for_hash = default_config_text()
+    # A copy: the cached parse is shared by every load.
+    raw = copy.deepcopy(_default_tables())
     source = "<defaults>"
     if path is not None:
         p = Path(path)
@@ -338,7 +351,6 @@ def load_config(path: str | Path | None = None, overrides: Mapping | None = None
         except UnicodeDecodeError:
             raise ConfigError(str(p), "<file>", "must be UTF-8 text") from None
         raw = _merge(raw, _parse_toml(user_text, str(p)))
-        text_for_hash += "\n" + user_text
         source = str(p)
     if overrides:
         raw = _merge(raw, overrides)

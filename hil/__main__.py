@@ -43,7 +43,8 @@ def _run_parser(sub) -> None:
                         "wall time, plant in real time (default: lockstep on frames)")
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@T[+DURATION]",
-                   help="inject a fault between plant and controller (repeatable; virtual bus); "
+                   help="inject a fault (repeatable): between plant and controller on the virtual "
+                        "bus; kill-restart (the controller process) on udp_multicast/socketcan; "
                         "an unknown KIND lists the known ones")
     p.add_argument("--config", default=None, help="TOML merged over the defaults")
     p.add_argument("--out", required=True, type=Path)
@@ -109,18 +110,21 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.verb == "run":
         from hil.harness import run_closed_loop  # noqa: PLC0415
-        tap = None
+        tap, process_faults = None, []
         if args.fault:
-            from hil.faults import FaultInjector, FaultSpecError  # noqa: PLC0415
+            from hil.faults import FaultInjector, FaultSpecError, process_faults as for_processes  # noqa: PLC0415
             try:
-                tap = FaultInjector(args.fault, seed=args.seed)
+                if args.bus == "virtual":
+                    tap = FaultInjector(args.fault, seed=args.seed)
+                else:
+                    process_faults = for_processes(args.fault)
             except FaultSpecError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 2
         metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
                                   args.seed, bus=args.bus, channel=args.channel,
                                   realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
-                                  tap=tap)
+                                  tap=tap, process_faults=process_faults)
         print(json.dumps(_headline(metrics), indent=1))
         print(f"wrote {args.out}/metrics.json, can.log, report.png")
         return 0

@@ -25,8 +25,10 @@ How frames are modified:
   controller's bus so that ``send`` raises ``can.CanOperationError`` while the fault is active
   (the harness must wrap its controller bus and report the failure to the core, as
   ``firmware_py.runner.Runner.send`` does);
-- ``kill-restart`` (the controller process killed and restarted) needs separate processes; the
-  virtual lockstep harness runs the controller in its own process, so the injector refuses it.
+- ``kill-restart`` (the controller process killed with SIGKILL at T and a new one started at
+  T + DURATION) acts on processes, not frames: ``hil.processes`` carries it out on separate-process
+  buses (``--bus udp_multicast`` or ``socketcan``) and ``kill_restart_report`` evaluates it; the
+  in-process virtual harness has no controller process, so the injector refuses it there.
 
 Expected reactions (``KINDS[kind].expect``) follow CAN_MATRIX.md and the runtime's documented
 state machine: a lost or invalid essential input -> SAFE, one strut corner implausible ->
@@ -134,9 +136,11 @@ def _kinds() -> dict[str, FaultKind]:
         [DAMPER_CMD], note="discarded by the drivers; hold, then de-energise")
     add("send-fail", "the controller's bus raises can.CanOperationError on send", safe,
         "FaultBusError", note="needs the harness to wrap its controller bus (controller_bus)")
-    add("kill-restart", "controller process killed and restarted", safe, None,
+    add("kill-restart", "controller process killed (SIGKILL) and restarted", safe, None,
         virtual_only=False,
-        note="separate-process buses only; the virtual harness has no controller process")
+        note="separate-process buses only (--bus udp_multicast or socketcan); nothing is left to "
+             "send a flag: the damper drivers detect the silence (hold for damper.command_hold_s, "
+             "then de-energise) and the new process starts in INIT")
     return out
 
 
@@ -265,8 +269,8 @@ class FaultInjector:
         for f in self.faults:
             if not f.info.virtual_only:
                 raise FaultSpecError(
-                    f"fault {(f.text or f.kind)!r}: {f.info.expect.note} (the in-process lockstep harness "
-                    "cannot kill its controller)")
+                    f"fault {(f.text or f.kind)!r}: {f.info.expect.note} (the in-process virtual "
+                    "harness has no controller process to kill)")
         self.db = db or load_database()
         self._messages = {m.frame_id: m for m in self.db.messages}
         self._received = received_frame_ids(self.db)
@@ -480,3 +484,75 @@ def fault_report(faults: Sequence[FaultSpec], status: Sequence[StatusSample],
 
 def _rounded(x: float | None) -> float | None:
     return None if x is None else round(float(x), 6)
+
+
+def process_faults(specs: Iterable[FaultSpec | str]) -> list[FaultSpec]:
+    """The faults a separate-process run can carry out (``kill-restart``); any other kind is a
+    FaultSpecError naming it (the frame-level faults need the in-process tap: ``--bus virtual``)."""
+    out = [f if isinstance(f, FaultSpec) else parse_fault(f) for f in specs]
+    for f in out:
+        if f.info.virtual_only:
+            raise FaultSpecError(f"fault {(f.text or f.kind)!r}: frame-level faults are injected by the "
+                                 "in-process tap; use --bus virtual (across processes only "
+                                 "kill-restart is available)")
+    return out
+
+
+def kill_restart_report(events: Sequence[dict], cmd_t: Sequence[float], status_t: Sequence[float],
+                        status_state: Sequence[str], driver_timeouts: Sequence[Sequence[float]],
+                        hold_s: float) -> list[dict]:
+    """The ``faults`` entries of ``kill-restart`` faults (simulation seconds).
+
+    ``events`` are hil.processes' record of what was done (``killed_at_s``, ``restarted_at_s``);
+    ``cmd_t``/``status_t``/``status_state`` the controller's DAMPER_CMD and SUSP_STATUS frames
+    as logged; ``driver_timeouts`` the plant's (last command, de-energised) pairs. Per fault:
+
+    - ``commands_stopped_s``: kill -> the last DAMPER_CMD before the silence (> 0: frames already
+      on their way when the signal landed);
+    - ``detected_s`` = ``safe_or_degraded_s``: kill -> the drivers' de-energise (the only
+      receiver left to notice; ``damper.command_hold_s`` after the last command);
+    - ``restart_first_status_s`` and ``restart_first_state``: restart -> the new process's first
+      SUSP_STATUS, and the state it reports (INIT: a fresh controller trusts nothing yet);
+    - ``recovered_s``: restart -> its first ACTIVE SUSP_STATUS; ``outage_s``: the last command
+      of the killed process -> the first of the new one;
+    - ``status_frames_during_outage``: SUSP_STATUS frames between the two (0: nothing spoke for
+      the dead controller).
+    """
+    cmd = np.asarray(cmd_t, float)
+    st = np.asarray(status_t, float)
+    out = []
+    for event in events:
+        entry = {"fault": event["fault"], "kind": "kill-restart", "start_s": event["start_s"],
+                 "duration_s": event["duration_s"], "expected_state": "SAFE", "expected_flag": None,
+                 "killed_at_s": event.get("killed_at_s"), "restarted_at_s": event.get("restarted_at_s"),
+                 "commands_stopped_s": None, "detected_s": None, "safe_or_degraded_s": None,
+                 "drivers_hold_s": hold_s, "restart_first_status_s": None, "restart_first_state": None,
+                 "recovered_s": None, "outage_s": None, "status_frames_during_outage": None}
+        killed = event.get("killed_at_s")
+        if killed is None:
+            out.append(entry)
+            continue
+        # The silence is the first driver timeout at or after the kill (one period of slack: the
+        # listener counts a set as it arrives, the plant's time is that set's).
+        timeout = next(((last, off) for last, off in driver_timeouts if off >= killed - hold_s), None)
+        if timeout is not None:
+            last, off = timeout
+            entry["commands_stopped_s"] = round(last - killed, 6)
+            entry["detected_s"] = entry["safe_or_degraded_s"] = round(off - killed, 6)
+        restarted = event.get("restarted_at_s")
+        if restarted is not None:
+            after = np.flatnonzero(st >= restarted)
+            if after.size:
+                entry["restart_first_status_s"] = round(float(st[after[0]]) - restarted, 6)
+                entry["restart_first_state"] = status_state[int(after[0])]
+            active = [i for i in after if status_state[int(i)] == "ACTIVE"]
+            if active:
+                entry["recovered_s"] = round(float(st[active[0]]) - restarted, 6)
+            if timeout is not None:
+                new_cmd = cmd[cmd > timeout[1]]
+                if new_cmd.size:
+                    entry["outage_s"] = round(float(new_cmd[0]) - timeout[0], 6)
+                    entry["status_frames_during_outage"] = int(np.count_nonzero(
+                        (st > timeout[0]) & (st < new_cmd[0])))
+        out.append(entry)
+    return out

@@ -132,8 +132,11 @@ def resolve_run(track: str, speed_kmh: float | None, duration_s: float | None, s
 def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None = None,
                     duration_s: float | None = None, seed: int = 1, *, bus: str = "virtual",
                     channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
-                    out_dir: Path | str, tap: Tap | None = None, write_report: bool = True) -> dict:
-    """One run; returns the metrics (also written to ``out_dir/metrics.json``)."""
+                    out_dir: Path | str, tap: Tap | None = None, process_faults=(),
+                    write_report: bool = True) -> dict:
+    """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
+    faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
+    processes (``hil.faults.process_faults``)."""
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r} (known: {', '.join(CONTROLLERS)})")
     out_dir = Path(out_dir)
@@ -146,6 +149,8 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     if bus == "virtual":
         if realtime:
             raise ValueError("--realtime needs separate processes (--bus udp_multicast or socketcan)")
+        if process_faults:
+            raise ValueError("kill-restart needs separate processes (--bus udp_multicast or socketcan)")
         record, lockstep = _run_virtual(config, controller, track_obj, speed, duration, seed,
                                         channel, log_path, tap)
         timing_kwargs = {"timing_basis": TIMING_BASIS_LOCKSTEP,
@@ -157,7 +162,8 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
             raise ValueError("the fault-injection tap works on the virtual bus only")
         record, processes = run_separate_processes(config, controller, track, speed, duration, seed,
                                                    bus=bus, channel=channel, realtime=realtime,
-                                                   log_path=log_path, out_dir=out_dir)
+                                                   log_path=log_path, out_dir=out_dir,
+                                                   faults=process_faults)
         timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES if realtime else TIMING_BASIS_PROCESSES_LOCKSTEP}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(processes.pop("wallclock"), indent=1), "utf-8")
         lockstep = {"processes": processes}
@@ -175,6 +181,12 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     if tap is not None and hasattr(tap, "faults"):
         from hil.faults import fault_report  # noqa: PLC0415
         result["faults"] = fault_report(tap.faults, tap.status, run_end_s=duration)
+    if process_faults:
+        from hil.faults import kill_restart_report  # noqa: PLC0415
+        processes = lockstep["processes"]
+        result["faults"] = kill_restart_report(
+            processes.get("kill_restart", []), trace.cmd_t, trace.status_t, trace.status_state,
+            processes["plant"].get("driver_timeouts", []), float(config.damper.command_hold_s))
     if lockstep.get("tap") is not None:
         result["tap"] = lockstep["tap"]
     if lockstep.get("processes") is not None:

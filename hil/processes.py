@@ -77,7 +77,8 @@ class _Listener(can.Listener):
     frame to its DAMPER_CMD is kept as the round trip.
     """
 
-    def __init__(self, path: Path, controller_ids: frozenset[int], set_clock=None):
+    def __init__(self, path: Path, controller_ids: frozenset[int], set_clock=None, *,
+                 sensor_phase_s: float = 0.0):
         self.writer = can.Logger(str(path))
         self.controller_ids = controller_ids
         self.set_clock = set_clock
@@ -88,6 +89,18 @@ class _Listener(can.Listener):
         self._held: list[can.Message] = []
         self._set_started_wall: float | None = None
         self._cycle_time = 0.0          # of the controller's latest DAMPER_CMD
+        self._first_sensor_wall: float | None = None
+        self._sensor_phase_s = float(sensor_phase_s)
+
+    def sim_time_s(self) -> float | None:
+        """The plant's simulation time as this listener sees it (None before its first frame):
+        lockstep, the sets counted; real time, the wall time since the first sensor frame."""
+        with self.lock:
+            if self.set_clock is not None:
+                return self.set_clock.now_s if self.count else None
+            if self._first_sensor_wall is None:
+                return None
+            return time.monotonic() - self._first_sensor_wall + self._sensor_phase_s
 
     def on_message_received(self, msg: can.Message) -> None:
         wall = time.monotonic()
@@ -95,6 +108,8 @@ class _Listener(can.Listener):
         msg.is_rx = not from_controller
         with self.lock:
             if self.set_clock is None:
+                if self._first_sensor_wall is None and msg.arbitration_id in SET_ORDER:
+                    self._first_sensor_wall = wall
                 self.writer.on_message_received(msg)
             else:
                 self._restamp(msg, from_controller, wall)
@@ -168,15 +183,119 @@ class _ReadySocket:
         self.sock.close()
 
 
+class _Controllers:
+    """The controller process and, after a ``kill-restart`` fault, its successors. Each start is
+    one ``python -m firmware_py run`` with its own log (``controller.log``, then
+    ``controller.restart1.log``, ...) and waits for its ``READY=1``."""
+
+    def __init__(self, command: list[str], out_dir: Path, plog, env: dict):
+        self.command, self.out_dir, self.plog, self.env = command, out_dir, plog, env
+        self.ready = _ReadySocket()
+        self.process: subprocess.Popen | None = None
+        self.starts = 0
+        self.lock = threading.Lock()
+
+    def start(self) -> float:
+        """Starts the next controller; returns the wall seconds until it said READY=1."""
+        log_name = "controller.log" if self.starts == 0 else f"controller.restart{self.starts}.log"
+        cmd = [*self.command, "--log", str(self.out_dir / log_name)]
+        with self.lock:
+            self.plog.write("$ " + " ".join(cmd) + "\n")
+            self.plog.flush()
+            self.process = subprocess.Popen(cmd, stdout=self.plog, stderr=subprocess.STDOUT,
+                                            env=dict(self.env, NOTIFY_SOCKET=self.ready.name))
+            self.starts += 1
+            process = self.process
+        return self.ready.wait_ready(process, READY_TIMEOUT_S)
+
+    def kill(self) -> None:
+        """SIGKILL: no fail-safe frame, no clean-up, as a crash or the OOM killer would."""
+        with self.lock:
+            process = self.process
+        if process is not None and process.poll() is None:
+            process.kill()
+            process.wait()
+
+    def stop(self) -> int | None:
+        """SIGTERM to the running controller (it sends its fail-safe frame and exits)."""
+        with self.lock:
+            process = self.process
+        if process is None:
+            return None
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=SHUTDOWN_S)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        return process.returncode
+
+    def close(self) -> None:
+        self.ready.close()
+
+
+class _KillRestart(threading.Thread):
+    """Carries out ``kill-restart`` faults on the plant's simulation time as the listener sees
+    it: SIGKILL at the onset, a new controller process at the end (none without a duration).
+    ``events`` holds what was done and when (simulation and wall time) for the fault report."""
+
+    POLL_S = 0.002
+
+    def __init__(self, faults, listener: _Listener, controllers: _Controllers):
+        super().__init__(name="kill-restart", daemon=True)
+        self.faults, self.listener, self.controllers = list(faults), listener, controllers
+        self.events: list[dict] = []
+        self.error: str | None = None
+        self._stop_event = threading.Event()
+
+    def _wait_sim(self, t_s: float) -> float | None:
+        while not self._stop_event.is_set():
+            now = self.listener.sim_time_s()
+            if now is not None and now >= t_s:
+                return now
+            self._stop_event.wait(self.POLL_S)
+        return None
+
+    def run(self) -> None:
+        try:
+            for fault in sorted(self.faults, key=lambda f: f.start_s):
+                event = {"fault": fault.text or fault.kind, "start_s": fault.start_s,
+                         "duration_s": fault.duration_s}
+                self.events.append(event)
+                killed = self._wait_sim(fault.start_s)
+                if killed is None:
+                    return
+                self.controllers.kill()
+                event["killed_at_s"] = round(killed, 6)
+                if fault.duration_s is None:
+                    continue
+                restarted = self._wait_sim(fault.end_s)
+                if restarted is None:
+                    return
+                event["restarted_at_s"] = round(restarted, 6)
+                event["restart_ready_wall_s"] = round(self.controllers.start(), 3)
+        except Exception as exc:   # noqa: BLE001 - reported with the run, never a hung plant
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(timeout=READY_TIMEOUT_S)
+
+
 def run_separate_processes(config, controller: str, track: str, speed_kmh: float, duration_s: float,
                            seed: int, *, bus: str, channel: str | None, realtime: bool,
-                           log_path: Path, out_dir: Path) -> tuple[RunRecord, dict]:
+                           log_path: Path, out_dir: Path, faults=()) -> tuple[RunRecord, dict]:
     """One run; returns the plant's record and what the processes reported (``info``; its
-    ``wallclock`` part holds the figures that differ from run to run)."""
+    ``wallclock`` part holds the figures that differ from run to run). ``faults``: FaultSpecs of
+    the kinds that act on processes (``kill-restart``); their events are ``info["kill_restart"]``."""
     channel = channel or DEFAULT_CHANNELS[bus]
     npz_path = out_dir / "plant.npz"
     config_args = ["--config", config.source] if config.source != "<defaults>" else []
     active = controller in MODE_REQ
+    faults = list(faults)
+    if faults and not active:
+        raise ValueError(f"{faults[0].text or faults[0].kind}: a passive run has no controller process")
     plant_cmd = [sys.executable, "-m", "plant_sim", "run", "--interface", bus, "--channel", channel,
                  "--track", track, "--speed-kmh", repr(speed_kmh), "--duration", repr(duration_s),
                  "--seed", str(seed), "--damper", PLANT_DAMPER[controller],
@@ -185,50 +304,49 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     if active:
         plant_cmd += ["--mode-req", MODE_REQ[controller]]
     ctrl_cmd = [sys.executable, "-m", "firmware_py", "run", "--interface", bus, "--channel", channel,
-                "--mode", controller, "--trigger", "clock" if realtime else "lockstep",
-                "--log", str(out_dir / "controller.log"), "-q", *config_args]
+                "--mode", controller, "--trigger", "clock" if realtime else "lockstep", "-q", *config_args]
 
     set_clock = None if realtime else SensorSetClock(config.runtime.period_s, config.plant.sensor_phase_s)
     listener_bus = open_listener_bus(bus, channel, config.bus.receive_buffer_bytes)
-    listener = _Listener(log_path, sent_frame_ids(), set_clock)
+    listener = _Listener(log_path, sent_frame_ids(), set_clock, sensor_phase_s=config.plant.sensor_phase_s)
     notifier = can.Notifier(listener_bus, [listener], timeout=0.05)
-    ready = _ReadySocket()
-    ctrl = None
+    controllers = None
+    kill_restart = None
     info: dict = {"bus": bus, "channel": channel, "pacing": "realtime" if realtime else "lockstep"}
     wall: dict = {"note": "wall-clock figures of this run (not reproducible; kept out of metrics.json)"}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    plant_timeout = READY_TIMEOUT_S + (duration_s * 50.0 if not realtime else duration_s + 10.0)
+    plant_timeout = READY_TIMEOUT_S * (1 + len(faults)) + (duration_s * 50.0 if not realtime else duration_s + 10.0)
     try:
         with open(out_dir / "processes.log", "w", encoding="utf-8") as plog:
             if active:
-                plog.write("$ " + " ".join(ctrl_cmd) + "\n")
-                plog.flush()
-                ctrl = subprocess.Popen(ctrl_cmd, stdout=plog, stderr=subprocess.STDOUT,
-                                        env=dict(env, NOTIFY_SOCKET=ready.name))
-                wall["controller_ready_s"] = round(ready.wait_ready(ctrl, READY_TIMEOUT_S), 3)
+                controllers = _Controllers(ctrl_cmd, out_dir, plog, env)
+                wall["controller_ready_s"] = round(controllers.start(), 3)
                 if realtime and not listener.first_status.wait(READY_TIMEOUT_S):
                     raise RuntimeError("no SUSP_STATUS from the controller on the bus")
             plog.write("$ " + " ".join(plant_cmd) + "\n")
             plog.flush()
+            if faults:
+                kill_restart = _KillRestart(faults, listener, controllers)
+                kill_restart.start()
             plant = subprocess.run(plant_cmd, stdout=plog, stderr=subprocess.STDOUT, env=env,
                                    timeout=plant_timeout, check=False)
             if plant.returncode != 0:
                 raise RuntimeError(f"plant process failed ({plant.returncode}); see {out_dir / 'processes.log'}")
     finally:
-        if ctrl is not None and ctrl.poll() is None:
-            ctrl.send_signal(signal.SIGTERM)   # the controller sends its fail-safe frame and exits
-            try:
-                ctrl.wait(timeout=SHUTDOWN_S)
-            except subprocess.TimeoutExpired:
-                ctrl.kill()
-                ctrl.wait()
-        if ctrl is not None:
-            info["controller_returncode"] = ctrl.returncode
-        ready.close()
+        if kill_restart is not None:
+            kill_restart.stop()
+        if controllers is not None:
+            info["controller_returncode"] = controllers.stop()
+            info["controller_starts"] = controllers.starts
+            controllers.close()
         time.sleep(0.2)   # the last frames reach the listener
         notifier.stop()
         listener.stop()
         listener_bus.shutdown()
+    if kill_restart is not None:
+        if kill_restart.error:
+            raise RuntimeError(f"kill-restart failed: {kill_restart.error}")
+        info["kill_restart"] = kill_restart.events
     info["frames_logged"] = listener.count
     if set_clock is not None:
         info["lockstep_sets"] = {"complete": set_clock.sets_complete, "incomplete": set_clock.sets_incomplete,

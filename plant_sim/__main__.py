@@ -107,7 +107,8 @@ def _cmd_run(args) -> int:
     stats.update(cycles=n_cycles, warm_up_s=round(warm_s, 3), stale_frames_drained=stale,
                  damper_cmd_accepted=plant.stats["damper_cmd_accepted"],
                  damper_cmd_discarded=plant.stats["damper_cmd_discarded"],
-                 sensor_frames_sent=plant.stats["frames_sent"])
+                 sensor_frames_sent=plant.stats["frames_sent"],
+                 driver_timeouts=plant.stats["driver_timeouts"])
     print("plant: " + json.dumps(stats), flush=True)
     if args.metrics_out:
         plant.recorder.to_npz(args.metrics_out, damper_cmd_accepted=plant.stats["damper_cmd_accepted"],
@@ -121,22 +122,38 @@ def _run_lockstep(plant, bus, n_cycles: int, timeout_s: float) -> dict:
     ``sensor_frames`` order), then wait (up to timeout_s of wall time) for the controller's
     DAMPER_CMD. It acts from the simulation time ``(k + 1) P``, the cycle time the controller's
     lockstep trigger gives it (as in the in-process virtual harness). A cycle without an answer
-    keeps the previous command and is counted."""
-    timeouts = 0
+    keeps the previous command (the drivers' hold, then de-energise) and is counted.
+
+    After one unanswered cycle the controller is taken as gone (killed, restarting): the plant
+    then waits only one period per cycle, so it runs on at about real time, as a vehicle would,
+    until commands come back. A command that arrives after its cycle's wait is applied when it is
+    found, before the next set is sent, so a late answer cannot shift every later one by a cycle."""
+    timeouts = late = 0
+    silent = False
+    silent_cycles = 0
     for k in range(n_cycles):
+        while (msg := bus.recv(timeout=0.0)) is not None:
+            if msg.arbitration_id == DAMPER_CMD:
+                plant.on_frame(msg, t_s=k * CYCLE_S)
+                late += 1
+                silent = False
         for msg in plant.sensor_frames(k * CYCLE_S):
             bus.send(msg)
-        deadline = time.monotonic() + timeout_s
+        silent_cycles += silent
+        deadline = time.monotonic() + (CYCLE_S if silent else timeout_s)
         while True:
             remaining = deadline - time.monotonic()
             msg = bus.recv(timeout=remaining) if remaining > 0.0 else None
             if msg is None:
                 timeouts += 1
+                silent = True
                 break
             if msg.arbitration_id == DAMPER_CMD:
                 plant.on_frame(msg, t_s=(k + 1) * CYCLE_S)
+                silent = False
                 break
-    return {"pacing": "lockstep", "command_timeouts": timeouts}
+    return {"pacing": "lockstep", "command_timeouts": timeouts, "late_commands": late,
+            "cycles_paced_without_controller": silent_cycles}
 
 
 def _run_realtime(plant, bus, n_cycles: int) -> dict:

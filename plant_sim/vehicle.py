@@ -257,7 +257,6 @@ class VehiclePlant:
         self._hold_s = float(d.command_hold_s)
         self._pending: list[tuple[float, tuple[float, float, float, float]]] = []
         self._last_command_s: float | None = None
-        self._deenergised_at: float | None = None
         self.recorder = PlantRecorder(max(1, int(round(pc.step_hz / record_hz))) if record_hz > 0 else 0, pc.step_hz,
                                       self.static_tire_load,
                                       [config.geometry.front.free_stroke_bump_m] * 2
@@ -269,7 +268,8 @@ class VehiclePlant:
         self._decoder = FrameDecoder()
         self._e2e = E2EReceiver()
         self._sensor_constants = None
-        self.stats = {"damper_cmd_accepted": 0, "damper_cmd_discarded": 0, "frames_sent": 0}
+        self.stats = {"damper_cmd_accepted": 0, "damper_cmd_discarded": 0, "frames_sent": 0,
+                      "driver_timeouts": []}
         seq = np.random.SeedSequence(self.seed)
         self._noise = np.random.default_rng(seq.spawn(1)[0])
         self._diag = np.zeros(dyn.N_DIAG)
@@ -318,15 +318,23 @@ class VehiclePlant:
             if timeout and last is not None and t_cmd > last + hold:
                 times.append(last + hold)
                 values.append(off)
+                self._note_driver_timeout(last)
             times.append(t_cmd)
             values.append(cmd)
             last = t_cmd
         if timeout and last is not None and last + hold <= t_end:
             times.append(last + hold)
             values.append(off)
+            self._note_driver_timeout(last)
+            last = None   # de-energised: nothing more to time out until the next command
         self._last_command_s = last
         del pending[:n_due]
         return np.array(times), np.array(values), values
+
+    def _note_driver_timeout(self, last_command_s: float) -> None:
+        """The drivers de-energised at last_command_s + hold: kept as (last command, off) for the
+        fault reports (a lost controller shows here, not on the bus)."""
+        self.stats["driver_timeouts"].append((round(last_command_s, 9), round(last_command_s + self._hold_s, 9)))
 
     def advance(self, t_end_s: float) -> None:
         """Integrate with the fixed step up to the last step boundary <= t_end_s."""

@@ -16,6 +16,7 @@ stroke widened by that margin, and a deflection outside it is physically impossi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -81,7 +82,9 @@ class AxleGeometry:
 
     def check(self, prefix: str) -> None:
         """Raise ConfigError (naming ``prefix.KEY``) when this geometry cannot be a working linkage."""
-        _check_axle(self, prefix)
+        problem = _axle_problem(self, prefix)
+        if problem is not None:
+            raise ConfigError(problem.key, problem.value, problem.allowed)
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,17 @@ def geometry_hash(geometry: GeometryConfig) -> str:
 
 def _distance(a: Point, b: Point) -> float:
     return math.dist(a, b)
+
+
+@functools.lru_cache(maxsize=64)
+def _axle_problem(axle: AxleGeometry, prefix: str) -> ConfigError | None:
+    """The linkage check's verdict, remembered per (frozen, hashable) axle: it runs the linkage
+    solver over the whole stroke (~10 ms), and every configuration load checks the same axles."""
+    try:
+        _check_axle(axle, prefix)
+    except ConfigError as exc:
+        return exc
+    return None
 
 
 def _check_axle(axle: AxleGeometry, prefix: str) -> None:
