@@ -34,6 +34,11 @@
   (``ReceiveQueue``), frames that cannot be sent are dropped (not in ``--log``, counted in the
   summary), and once the interface is up again frames flow and the controller recovers after
   the debounce.
+- An interface that disappears (socketcan: ``ip link del CH``, a USB adapter unplugged; the
+  socket reports ENODEV, its sends ENXIO) leaves a socket bound to a device that no longer
+  exists, so the bus is reopened: every ``BUS_REOPEN_INTERVAL_S`` the runner tries
+  ``bus_factory`` again (a failure is logged once and retried) and, once it succeeds, moves the
+  reader to the new bus. The controller is SAFE meanwhile and recovers after the debounce.
 - ``--scenario demo``: a second bus on the same channel plays plausible sensor frames at their
   cycle times, with a 150 ms sensor dropout at 0.6 s so the controller visibly goes SAFE and
   recovers after the debounce.
@@ -44,6 +49,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import math
 import queue
@@ -78,6 +84,19 @@ BUS_STATE_POLL_S = 0.2
 # a gap; and a link that comes back is read again within the cap.
 RECEIVE_BACKOFF_MIN_S = 0.01
 RECEIVE_BACKOFF_MAX_S = 0.2
+# Errors that mean the socket's device is gone (not merely down): only a new bus helps.
+DEVICE_GONE_ERRNOS = frozenset({errno.ENODEV, errno.ENXIO, errno.EBADF})
+# Between attempts to reopen a vanished bus: an interface re-created by udev or a script is back
+# within a second; trying faster only fills the log.
+BUS_REOPEN_INTERVAL_S = 1.0
+
+
+def device_gone(exc: BaseException) -> bool:
+    """Whether a bus error says the device itself is gone (ENODEV/ENXIO/EBADF)."""
+    code = getattr(exc, "error_code", None)
+    if code is None:
+        code = getattr(exc, "errno", None)
+    return code in DEVICE_GONE_ERRNOS
 
 
 # ------------------------------------------------------------------------------------------------
@@ -281,6 +300,14 @@ class Runner:
         self._bus_state_pollable = True
         self.bus_state_errors = 0
         self.t_origin = 0.0
+        self.spec = None
+        self.can_notifier: can.Notifier | None = None
+        self._listeners: list = []
+        self._device_gone_since: float | None = None
+        self._next_reopen = -math.inf
+        self._reopen_failing = False
+        self.bus_reopens = 0
+        self.bus_reopen_failures = 0
 
     def request_stop(self, signum, _frame) -> None:
         self.stop_requested = True
@@ -302,6 +329,7 @@ class Runner:
             except (can.CanError, OSError) as exc:
                 self.send_failures += 1
                 self.core.report_bus_error(self._now_core(), f"send failed: {exc}")
+                self._note_device_gone(exc)
                 if not self._send_failing:
                     self._send_failing = True
                     log.warning("send failed: %s (frames that cannot be sent are dropped)", exc,
@@ -344,9 +372,53 @@ class Runner:
             self.bus_state_errors += 1
             self.core.report_bus_error(self._now_core(), "bus state ERROR (bus-off)")
 
+    def _note_device_gone(self, exc: BaseException) -> None:
+        if self._device_gone_since is None and device_gone(exc):
+            self._device_gone_since = time.monotonic()
+            log.warning("bus device gone (%s): reopening it every %.1f s", exc, BUS_REOPEN_INTERVAL_S,
+                        extra={"fields": {"event": "bus_gone", "error": str(exc)}})
+
+    def maybe_reopen_bus(self, now_mono: float) -> None:
+        """Once the device is gone: at most every BUS_REOPEN_INTERVAL_S, a new bus from
+        ``bus_factory``; on success the reader moves to it (the old one is shut down)."""
+        if self._device_gone_since is None or now_mono < self._next_reopen:
+            return
+        self._next_reopen = now_mono + BUS_REOPEN_INTERVAL_S
+        try:
+            new_bus = self.bus_factory(self.spec)
+        except (BusOpenError, can.CanError, OSError, ValueError) as exc:
+            self.bus_reopen_failures += 1
+            if not self._reopen_failing:
+                self._reopen_failing = True
+                log.warning("bus %s cannot be reopened yet: %s (retrying)", self.spec.describe(), exc,
+                            extra={"fields": {"event": "bus_reopen_failed", "error": str(exc)}})
+            return
+        # The reader thread ends within one back-off (it is in recv or waiting after an error);
+        # the controller is SAFE without a bus, so the pause costs nothing it has not lost.
+        if self.can_notifier is not None:
+            # Notifier.stop() stops its listeners too: the receive queue and the frame log go on.
+            for listener in self._listeners:
+                self.can_notifier.remove_listener(listener)
+            self.can_notifier.stop()
+        old, self.bus = self.bus, new_bus
+        try:
+            old.shutdown()
+        except (can.CanError, OSError) as exc:   # a socket of a vanished device may not close cleanly
+            log.info("closing the vanished bus: %s", exc)
+        set_receive_buffer(new_bus, self.config.bus.receive_buffer_bytes)
+        self.can_notifier = can.Notifier(new_bus, self._listeners, timeout=0.05)
+        self.bus_reopens += 1
+        gone_s = now_mono - self._device_gone_since
+        self._device_gone_since = None
+        self._reopen_failing = False
+        self._bus_state_pollable = True
+        log.warning("bus %s reopened after %.1f s", self.spec.describe(), gone_s,
+                    extra={"fields": {"event": "bus_reopened", "gone_s": gone_s}})
+
     def handle_received(self, stamp, msg) -> list:
         if stamp is None:  # the Notifier's reader failed: the bus is unusable
             self.core.report_bus_error(self._now_core(), f"receive failed: {msg}")
+            self._note_device_gone(msg)
             return []
         if self.args.trigger == "clock":
             self.core.on_frame(msg.arbitration_id, bytes(msg.data), stamp,
@@ -361,11 +433,10 @@ class Runner:
         args, config = self.args, self.config
         mode = ControlMode.from_cli(args.mode) if args.mode else None
         self.core = ControllerCore(config, mode)
-        spec = resolve_bus_spec(config, args.interface, args.channel)
+        self.spec = spec = resolve_bus_spec(config, args.interface, args.channel)
         self.bus = self.bus_factory(spec)
         scenario_bus = None
         receiver = None
-        notifier = None
         scenario = None
         drops_before = read_drop_counters(spec.interface, spec.channel)
         try:
@@ -388,8 +459,8 @@ class Runner:
             # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
             self.receiver = receiver = ReceiveQueue(stamp, backoff_max_s=min(
                 RECEIVE_BACKOFF_MAX_S, config.supervision.recovery_debounce_s / 2))
-            listeners = [receiver] + ([self.frame_log] if self.frame_log else [])
-            notifier = can.Notifier(self.bus, listeners, timeout=0.05)
+            self._listeners = [receiver] + ([self.frame_log] if self.frame_log else [])
+            self.can_notifier = can.Notifier(self.bus, self._listeners, timeout=0.05)
             for signum in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(signum, self.request_stop)
             apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
@@ -427,8 +498,8 @@ class Runner:
                 scenario.join(timeout=1.0)
             if receiver is not None:
                 receiver.stop()
-            if notifier is not None:
-                notifier.stop()
+            if self.can_notifier is not None:
+                self.can_notifier.stop()
             if self.frame_log is not None:
                 self.frame_log.stop()
             if self.shadow_log is not None:
@@ -473,6 +544,7 @@ class Runner:
                     break
                 self.send(frames, time.time())
                 self.poll_bus_state(time.monotonic())
+                self.maybe_reopen_bus(time.monotonic())
                 if end is not None and t_cycle >= end - 1e-9:
                     break
         finally:
@@ -500,6 +572,7 @@ class Runner:
             self.send(frames, time.time())
         self.watchdog.poll()
         self.poll_bus_state(time.monotonic())
+        self.maybe_reopen_bus(time.monotonic())
 
     def _run_lockstep(self, receiver: ReceiveQueue) -> None:
         from firmware_py.lockstep import LockstepTrigger  # noqa: PLC0415
@@ -544,6 +617,9 @@ class Runner:
         if self.receiver is not None and self.receiver.errors:
             lines.append(f"receive errors: {self.receiver.errors} "
                          f"(receiving again {self.receiver.recoveries} time(s))")
+        if self.bus_reopens or self.bus_reopen_failures:
+            lines.append(f"bus reopened: {self.bus_reopens} time(s) "
+                         f"({self.bus_reopen_failures} failed attempt(s) while the device was gone)")
         lines.append("states:     " + ", ".join(f"{ControllerState(s).name} {n}"
                                                for s, n in sorted(stats.state_cycles.items())) + " cycles")
         for tr in core.transitions:

@@ -305,6 +305,74 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
           f"{plant.recv_errors} receive error(s) at the test's own socket")
 
 
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", "link", *args], check=True, timeout=60)
+
+
+@pytest.mark.socketcan
+@needs_vcan
+@pytest.mark.skipif(os.geteuid() != 0, reason="deleting and creating vcan0 needs root")
+def test_interface_deleted_and_recreated_mid_run_is_reopened(tmp_path):
+    """``ip link del vcan0`` unbinds every CAN_RAW socket on it (ENODEV, then silence; sends
+    ENXIO), and a new vcan0 has a new ifindex: only a new socket hears it. The controller must
+    go SAFE, reopen the bus once the interface is back and be ACTIVE again after the debounce."""
+    config = load_config()
+    period, debounce = config.runtime.period_s, config.supervision.recovery_debounce_s
+    ready = _ReadySocket()
+    ctrl_log, ctrl_out = tmp_path / "controller.log", tmp_path / "controller.out"
+    pid = _fork_controller(["--interface", "socketcan", "--channel", CHANNEL, "--mode", "sky-ra",
+                            "--trigger", "lockstep", "--log", str(ctrl_log)], ctrl_out, ready.name)
+    try:
+        ready.wait(pid, timeout_s=120.0)
+        with _open_test_bus() as bus:
+            plant = _LockstepSensors(bus, ControlMode.SKYHOOK_RA, period)
+            plant.run_sets(40)
+            assert plant.statuses[-1][1]["State"] == ControllerState.ACTIVE, plant.statuses[-1]
+        _ip("del", CHANNEL)
+        time.sleep(2.5)          # > 2 reopen attempts while it is absent
+        _ip("add", CHANNEL, "type", "vcan")
+        _ip("set", CHANNEL, "up")
+        with _open_test_bus() as bus:
+            plant2 = _LockstepSensors(bus, ControlMode.SKYHOOK_RA, period)
+            plant2.k = 41
+            # The controller's reader is on the old socket until its next reopen attempt: sets
+            # sent before that are not heard (the controller closes none of them). Send until
+            # commands come back, then through the debounce.
+            give_up = time.monotonic() + 120.0
+            while not plant2.commands:
+                assert time.monotonic() < give_up, "no DAMPER_CMD after vcan0 was re-created"
+                for msg in plant2.set_frames(plant2.k):
+                    bus.send(msg, timeout=1.0)
+                plant2.collect(until_command=True, timeout_s=1.0)
+                plant2.k += 1
+            plant2.run_sets(round(debounce / period) + 30)
+            code = _stop(pid)
+    finally:
+        ready.close()
+        if not Path(f"/sys/class/net/{CHANNEL}").exists():
+            _ip("add", CHANNEL, "type", "vcan")
+            _ip("set", CHANNEL, "up")
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
+    output = ctrl_out.read_text()
+    assert code == 0, output
+    assert "No such device" in output, output
+    assert _summary_value(output, r"bus reopened: (\d+) time") == 1, output
+    assert _summary_value(output, r"\((\d+) failed attempt") >= 1, output
+    states = [s["State"] for _, s in plant2.statuses]
+    first_active = states.index(ControllerState.ACTIVE)
+    assert set(states[:first_active]) == {ControllerState.SAFE}, states
+    assert plant2.statuses[0][1]["FaultBusError"] == 1
+    assert set(states[first_active:]) == {ControllerState.ACTIVE}
+    # The debounce runs from the bus error, reported on the controller's set clock one or two
+    # cycles before the first status heard here.
+    assert (first_active + 2) * period >= debounce - 1e-9
+    print(f"interface re-created: ACTIVE again {first_active} cycles after commands came back")
+
+
 @pytest.mark.socketcan
 @needs_vcan
 def test_overruns_are_detected_and_reported_in_susp_status(tmp_path):
@@ -613,7 +681,7 @@ def test_socketcan_suite_in_vm():
                                    timeout_s=VM_TIMEOUT_S, workdir=REPO_ROOT, memory_mib=1024, env=env)
         report = f"status={result.status} rc={result.returncode} {result.detail}\n{result.output}"
         assert result.status == "ok" and result.returncode == 0, report
-        assert "3 passed" in result.output and "skipped" not in result.output, report
+        assert "4 passed" in result.output and "skipped" not in result.output, report
         print(result.output)
         print(f"vcan VM HIL: boot {result.boot_s:.1f} s, total {result.total_s:.1f} s")
     finally:
