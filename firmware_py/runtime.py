@@ -20,7 +20,9 @@ State machine (CAN_MATRIX.md "State"):
   implausible, two or more strut signals invalid, a bus error (error frame, bus-off, send
   failure), ``supervision.overrun_safe_count`` overruns within ``runtime.lateness_window_s``, or
   the control law raising. Left when no cause remains, every input that caused it having been
-  valid for ``supervision.recovery_debounce_s`` (per-input debounce, see supervision.py); it is
+  valid for ``supervision.recovery_debounce_s`` (per-input debounce, see supervision.py) and
+  no sooner than that debounce after SAFE was entered (an input's debounce runs from its
+  frame's stamp, which may lie before the cycle that acted on it); it is
   left for DEGRADED when exactly one strut is still invalid.
 
 Fault flags of SUSP_STATUS: timeouts and E2E/range describe what is present now (E2E: an error
@@ -181,6 +183,12 @@ class ControllerCore:
         self._overrun = DebouncedValidity(debounce)
         self._kinematics = DebouncedValidity(debounce)
         self._law_health = DebouncedValidity(debounce)
+        # SAFE is held at least this long after it was entered, whatever the inputs' own
+        # debounces say: they run from the frames' stamps, which may lie before the cycle that
+        # went SAFE (a frame stamped on a cycle boundary, a backdated stamp), and the outage must
+        # not be shorter than the debounce for it.
+        self._safe_dwell_s = debounce
+        self._safe_entered_t = -math.inf
         self._bus_error_reason = ""
         self._law_error_text = ""
         self._pending_bus_errors: list[tuple[float, str]] = []
@@ -548,6 +556,8 @@ class ControllerCore:
             if state is not _SAFE:
                 self._transition(t_s, ControllerState.SAFE, "; ".join(safe_causes))
             return
+        if state is _SAFE and t_s - self._safe_entered_t < self._safe_dwell_s - DEADLINE_TOLERANCE_S:
+            return
         if degraded_causes:
             if state is not _DEGRADED:
                 self._transition(t_s, ControllerState.DEGRADED, "; ".join(degraded_causes))
@@ -558,6 +568,8 @@ class ControllerCore:
             self._transition(t_s, ControllerState.ACTIVE, cause)
 
     def _transition(self, t_s: float, to_state: ControllerState, cause: str) -> None:
+        if to_state is _SAFE:
+            self._safe_entered_t = t_s
         record = Transition(t_s, self.state, to_state, cause)
         self.transitions.append(record)
         log.info("transition %s -> %s at t=%.3f s: %s", record.from_state.name, to_state.name,

@@ -26,7 +26,7 @@ import tomllib
 
 import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_protect
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from firmware_py.codec import (COUNTER_SIGNAL, CRC_SIGNAL, DAMPER_CMD, IMU_ACCEL, IMU_RATE,
@@ -288,8 +288,22 @@ def run_trigger(sequence) -> ControllerCore:
 # ------------------------------------------------------------------------------------------------
 # receive path
 # ------------------------------------------------------------------------------------------------
+# Found by the 10^5-example run: frames stamped 0.0 arriving after ten healthy cycles put the
+# controller in SAFE with their faults dated 0.0, and it left SAFE 0.39 s later (the debounce
+# counted from the stamp, not from when the faults were seen).
+BACKDATED_FAULTS = [
+    ("frame", 272, b"@\x00\x00\x00\x00\x00\x00\x00", 0.0, False, False, False),
+    ("frame", 288, b"c\x00\x00\x00\x00\x00\x00\x00", 0.0, False, False, False),
+    ("healthy", 10),
+    ("frame", 272, b"L\n\x00\x00\x00\xf5Q\x1f", 0.0, False, False, False),
+    ("frame", 288, b"b\x00\x00\x00\x00\x00\x00\x00", 0.0, False, False, False),
+    ("frame", 272, b"\xce\t\x00\x00\x00\x00\x00\x00", 0.0, False, False, False),
+    ("healthy", 60)]
+
+
 @FAST
 @given(steps)
+@example(BACKDATED_FAULTS)
 def test_receive_path_direct(sequence):
     run_direct(sequence)
 
@@ -351,6 +365,7 @@ def test_silence_after_anything_ends_in_safe(frames, t_last):
 @pytest.mark.slow
 @SLOW
 @given(steps)
+@example(BACKDATED_FAULTS)
 def test_receive_path_direct_slow(sequence):
     run_direct(sequence)
 

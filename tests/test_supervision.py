@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from firmware_py.codec import DAMPER_CMD, IMU_RATE, STRUT_POS, SUSP_STATUS, FrameDecoder
+from firmware_py.codec import DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_STATUS, FrameDecoder
 from firmware_py.runtime import ControllerCore, Fault
 from firmware_py.scheduler import FrameTrigger
 from firmware_py.types import ControllerState as S
@@ -232,6 +232,30 @@ def test_persisting_e2e_errors_go_safe_while_deadlines_hold():
     assert not core.supervisor.frames[IMU_RATE].lost
     run_cycles(trig, stream, 45, 150)
     assert core.state == S.ACTIVE
+
+
+def test_safe_lasts_the_debounce_even_when_its_fault_is_dated_before_the_cycle_that_saw_it():
+    """An IMU_ACCEL sample out of range for one frame, stamped exactly on the cycle at 0.31 and
+    so processed after it: its fault is dated 0.31 and its input valid again at 0.81, but SAFE,
+    entered at 0.32, is held for the whole debounce (0.82). (An accelerometer jump is never a
+    rate fault: the next, plausible sample adds no later fault.)"""
+    cfg, core, trig, stream = setup()
+    debounce = cfg.supervision.recovery_debounce_s
+    run_cycles(trig, stream, 0, 31)                  # the cycle at 0.31 has run
+    assert core.state == S.ACTIVE
+    stream.override["AccelZ"] = cfg.supervision.accel_limit_m_per_s2 + 0.4   # inside the DBC range
+    frame_id, data, _ = next(f for f in stream.frames(31) if f[0] == IMU_ACCEL)
+    stream.override.clear()
+    trig.feed(frame_id, data, 0.31)
+    for frame_id, data, t in stream.frames(31):
+        if frame_id != IMU_ACCEL:
+            trig.feed(frame_id, data, t)
+    run_cycles(trig, stream, 32, 32 + round(2 * debounce / PERIOD_S))
+    (entered,) = transitions_to(core, S.SAFE)
+    (left,) = [tr for tr in core.transitions if tr.from_state == S.SAFE]
+    assert entered.t_s == pytest.approx(0.32)
+    assert "AccelZ" in entered.cause
+    assert left.t_s - entered.t_s >= debounce - EPS, (entered, left)
 
 
 def test_unknown_extended_remote_ids_are_counted_never_decoded():
