@@ -12,7 +12,9 @@ Contract with the plant (``python -m plant_sim run --lockstep``):
   the set only in cycles with ``k % mode_req_every == 0`` (its DBC cycle time over the control
   period: 100 ms / 10 ms = every 10th cycle), then waits for the DAMPER_CMD of that cycle.
 - The first set the controller receives is cycle 0: the controller must be listening before the
-  plant sends (``hil.processes`` waits for the controller's ``READY=1``).
+  plant sends (``hil.processes`` waits for the controller's ``READY=1``). A controller that joins
+  a running plant (restarted after a crash) counts from its first set instead and learns the
+  plant's SUSP_MODE_REQ cadence from the first one it hears, without a jump in its time.
 - Frame i of ``SET_ORDER`` in set k carries the simulation time ``k P + sensor_phase + i *
   frame_spacing`` (exactly what ``VehiclePlant.sensor_frames`` stamps: ``plant.sensor_phase_s``
   and ``FRAME_SPACING_S`` back to back). The cycle answering set k runs at ``(k + 1) P``.
@@ -89,6 +91,9 @@ class SensorSetClock:
         self.sets_incomplete = 0        # closed with a frame missing
         self.timeout_completions = 0    # closed by rule 3
         self.resyncs = 0                # count re-aligned on SUSP_MODE_REQ
+        # k modulo mode_req_every of the sets that carry SUSP_MODE_REQ: 0 by the contract until
+        # the first one is heard (a controller that joined mid-run learns it then).
+        self.mode_req_phase: int | None = None
 
     @property
     def pending(self) -> bool:
@@ -96,7 +101,7 @@ class SensorSetClock:
 
     def expected(self, k: int) -> frozenset[int]:
         ids = {STRUT_POS, IMU_ACCEL, IMU_RATE}
-        if k % self.mode_req_every == 0:
+        if (k - (self.mode_req_phase or 0)) % self.mode_req_every == 0:
             ids.add(SUSP_MODE_REQ)
         return frozenset(ids)
 
@@ -119,15 +124,24 @@ class SensorSetClock:
         index of a set this frame closes before it joins the next one (rule 2) and of the set it
         completes itself (rule 1), each None when there is none."""
         position = SET_ORDER.index(frame_id)
+        every = self.mode_req_every
         if (frame_id == SUSP_MODE_REQ and not self.pending and self.k > 0
                 and SUSP_MODE_REQ not in self.expected(self.k - 1)):
+            if self.mode_req_phase is None:
+                # The first one heard, after a set that did not expect it: this side joined a
+                # running plant. Its cadence is learnt; the count (this side's time) stays.
+                self.mode_req_phase = (self.k - 1) % every
+                return self.frame_time(self.k - 1, position), None, None
             # It belongs to the set that just closed without it: the count has slipped against
             # the plant's (a whole set lost, or a set split by silence). Re-align on the plant's
             # mode-request cadence; the nearest multiple is right for slips under half of it.
-            aligned = int(round((self.k - 1) / self.mode_req_every)) * self.mode_req_every
+            phase = self.mode_req_phase
+            aligned = phase + int(round((self.k - 1 - phase) / every)) * every
             self.k = aligned + 1
             self.resyncs += 1
             return self.frame_time(aligned, position), None, None
+        if frame_id == SUSP_MODE_REQ and self.mode_req_phase is None:
+            self.mode_req_phase = self.k % every
         closed_before = None
         if self.pending and position <= self._last_position:
             closed_before = self._close(complete=False)

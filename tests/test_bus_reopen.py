@@ -9,7 +9,6 @@ device (ENXIO). Opening a bus while the device is absent fails as socketcan's bi
 from __future__ import annotations
 
 import errno
-import math
 import os
 import signal
 import threading
@@ -22,8 +21,10 @@ import pytest
 from firmware_py.bus import BusOpenError
 from firmware_py.codec import SUSP_STATUS, FrameDecoder
 from firmware_py.config import load_config
-from firmware_py.runner import DemoScenario, Runner, build_parser, device_gone
-from firmware_py.types import ControllerState, ControlMode
+from firmware_py.runner import Runner, build_parser, device_gone
+from firmware_py.types import ControllerState
+
+from bus_support import run_with_demo_sensors
 
 
 class Device:
@@ -115,47 +116,31 @@ def test_controller_reopens_a_deleted_and_recreated_interface(tmp_path):
     runner = Runner(args, config, bus_factory=device.open)
     decoder = FrameDecoder()
     seen: dict = {}
-    handlers = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
-    with can.Bus(interface="virtual", channel=channel) as sensor_bus, \
-            can.Bus(interface="virtual", channel=channel) as observer:
-        sensors = DemoScenario(sensor_bus, ControlMode.SKYHOOK_RA, period_s=config.runtime.period_s,
-                               dropout_at_s=math.inf)
 
-        def delete_once_active_then_recreate_then_stop_once_active_again():
-            phase = "before"
-            give_up = time.monotonic() + 15.0
-            while time.monotonic() < give_up:
-                msg = observer.recv(timeout=0.1)
-                if phase == "deleted":
-                    # Long enough for at least one failed reopen attempt while it is absent.
-                    if runner.bus_reopen_failures >= 1:
-                        device.create()
-                        phase = "recreated"
-                    continue
-                if msg is None or msg.arbitration_id != SUSP_STATUS:
-                    continue
-                state = decoder.decode(SUSP_STATUS, bytes(msg.data))["State"]
-                if phase == "before" and state == ControllerState.ACTIVE:
-                    device.delete()
-                    phase = "deleted"
-                elif phase == "recreated" and state == ControllerState.ACTIVE:
-                    seen["active_again"] = True
-                    seen["receive_queue_stopped"] = runner.receiver._stopping.is_set()
-                    break
-            runner.request_stop(signal.SIGTERM, None)
+    def delete_once_active_then_recreate_then_stop_once_active_again(observer):
+        phase = "before"
+        give_up = time.monotonic() + 15.0
+        while time.monotonic() < give_up:
+            msg = observer.recv(timeout=0.1)
+            if phase == "deleted":
+                # Long enough for at least one failed reopen attempt while it is absent.
+                if runner.bus_reopen_failures >= 1:
+                    device.create()
+                    phase = "recreated"
+                continue
+            if msg is None or msg.arbitration_id != SUSP_STATUS:
+                continue
+            state = decoder.decode(SUSP_STATUS, bytes(msg.data))["State"]
+            if phase == "before" and state == ControllerState.ACTIVE:
+                device.delete()
+                phase = "deleted"
+            elif phase == "recreated" and state == ControllerState.ACTIVE:
+                seen["active_again"] = True
+                seen["receive_queue_stopped"] = runner.receiver._stopping.is_set()
+                break
+        runner.request_stop(signal.SIGTERM, None)
 
-        watcher = threading.Thread(target=delete_once_active_then_recreate_then_stop_once_active_again,
-                                   daemon=True)
-        sensors.start()
-        watcher.start()
-        try:
-            assert runner.run() == 0
-        finally:
-            sensors.stop_event.set()
-            sensors.join(timeout=2)
-            watcher.join(timeout=20)
-            for signum, handler in handlers.items():
-                signal.signal(signum, handler)
+    run_with_demo_sensors(runner, config, channel, delete_once_active_then_recreate_then_stop_once_active_again)
     assert seen.get("active_again"), runner.core.transitions
     # One bus opened at the start, one reopened; the attempts in between failed and were counted.
     assert len(device.buses) == 2 and runner.bus_reopens == 1

@@ -9,7 +9,6 @@ same track and seed (bit for bit: same frames in, same ControllerCore calls, sam
 from __future__ import annotations
 
 import json
-import os
 
 import can
 import pytest
@@ -21,6 +20,8 @@ from firmware_py.lockstep import (FRAME_SPACING_S, SET_ORDER, LockstepTrigger, S
                                   mode_request_every)
 from firmware_py.scheduler import FrameTrigger
 from firmware_py.types import ControllerState
+
+from bus_support import multicast_usable, private_multicast_group
 
 P = 0.01
 PHASE = 0.002
@@ -131,6 +132,24 @@ def test_a_wholly_lost_set_is_realigned_by_the_next_mode_request():
     assert mode_frames[-1][3] == pytest.approx(20 * P + PHASE + 3 * FRAME_SPACING_S)
 
 
+@pytest.mark.parametrize("joined_at", [7, 3, 10, 15])
+def test_a_controller_joining_a_running_plant_learns_the_cadence_without_a_time_jump(joined_at):
+    """A restarted controller hears its first set at plant cycle ``joined_at``: it counts from
+    there (its own time base), one cycle per set, never jumping (a jump of 3+ periods would
+    time out every input); a set lost later is still realigned on the learnt cadence."""
+    sets = plant_sets(60)[joined_at:]
+    del sets[33 - joined_at]                       # plant cycle 33 lost entirely
+    core, trigger, answered = lockstep_calls(sets)
+    cycles = [t for t, _ in answered]
+    steps = [round((b - a) / P) for a, b in zip(cycles, cycles[1:])]
+    assert set(steps) <= {1, 2}, steps             # 2 only where the lost set is realigned
+    assert steps.count(2) <= 1
+    assert trigger.sets.mode_req_phase == (10 - joined_at) % 10
+    assert trigger.sets.resyncs == 1
+    # from the realignment on, the count is the plant's minus where it joined
+    assert cycles[-1] == pytest.approx((60 - joined_at) * P)
+
+
 def test_frames_outside_the_set_reach_the_core_without_moving_the_count():
     core = RecordingCore()
     trigger = LockstepTrigger(core, P, PHASE)
@@ -155,21 +174,12 @@ DURATION_S = 3.0
 TRACK, SPEED, SEED = "iso-smooth", 10.0, 5
 
 
-def _multicast_usable(group: str) -> str | None:
-    try:
-        bus = can.Bus(interface="udp_multicast", channel=group, receive_own_messages=False)
-    except Exception as exc:   # noqa: BLE001 - any failure means: no multicast here
-        return f"udp_multicast not usable here: {exc}"
-    bus.shutdown()
-    return None
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     from hil.harness import run_closed_loop
     # a group of its own: two test sessions on one host must not hear each other
-    group = f"239.74.{(os.getpid() >> 8) % 256}.{os.getpid() % 250 + 2}"
-    reason = _multicast_usable(group)
+    group = private_multicast_group(74)
+    reason = multicast_usable(group)
     if reason:
         pytest.skip(reason)
     config = load_config()

@@ -9,7 +9,6 @@ every frame of the run is in can.log.
 from __future__ import annotations
 
 import json
-import os
 
 import can
 import numpy as np
@@ -21,6 +20,8 @@ from firmware_py.lockstep import SET_ORDER
 from firmware_py.types import ControllerState
 from hil.faults import FaultSpecError, kill_restart_report, parse_fault, process_faults
 
+from bus_support import multicast_usable, private_multicast_group
+
 CONFIG = load_config()
 P = CONFIG.runtime.period_s
 HOLD = CONFIG.damper.command_hold_s
@@ -30,20 +31,11 @@ FAULT = "kill-restart@1.5+0.3"
 ACTUATOR_SETTLE_S = 0.03
 
 
-def _multicast_usable(group: str) -> str | None:
-    try:
-        bus = can.Bus(interface="udp_multicast", channel=group, receive_own_messages=False)
-    except Exception as exc:   # noqa: BLE001 - any failure means: no multicast here
-        return f"udp_multicast not usable here: {exc}"
-    bus.shutdown()
-    return None
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     from hil.harness import run_closed_loop
-    group = f"239.75.{(os.getpid() >> 8) % 256}.{os.getpid() % 250 + 2}"
-    reason = _multicast_usable(group)
+    group = private_multicast_group(75)
+    reason = multicast_usable(group)
     if reason:
         pytest.skip(reason)
     out = tmp_path_factory.mktemp("kill_restart")

@@ -44,6 +44,8 @@ from firmware_py.runner import DemoScenario, ReceiveQueue, Runner, build_parser
 from firmware_py.types import ControllerState, ControlMode
 from hil import vcan_vm
 
+from bus_support import run_with_demo_sensors
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CHANNEL = "vcan0"
 GENERIC_CPU = {"NUMBA_CPU_NAME": "generic"}
@@ -128,6 +130,15 @@ def _stop(pid: int, timeout_s: float = 60.0) -> int:
     os.kill(pid, signal.SIGKILL)
     os.waitpid(pid, 0)
     raise AssertionError("controller did not exit after SIGTERM")
+
+
+def _reap(pid: int) -> None:
+    """SIGKILL and wait for a forked controller that may already be gone (a test's finally)."""
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass
 
 
 def _wait_exit(pid: int, timeout_s: float) -> int:
@@ -275,11 +286,7 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
     finally:
         ready.close()
         ip_link.close()
-        try:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-        except (ProcessLookupError, ChildProcessError):
-            pass
+        _reap(pid)
     output = ctrl_out.read_text()
     assert code == 0, output
     assert "Network is down" in output and "receiving again" in output, output
@@ -352,11 +359,7 @@ def test_interface_deleted_and_recreated_mid_run_is_reopened(tmp_path):
         if not Path(f"/sys/class/net/{CHANNEL}").exists():
             _ip("add", CHANNEL, "type", "vcan")
             _ip("set", CHANNEL, "up")
-        try:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-        except (ProcessLookupError, ChildProcessError):
-            pass
+        _reap(pid)
     output = ctrl_out.read_text()
     assert code == 0, output
     assert "No such device" in output, output
@@ -395,11 +398,7 @@ def test_overruns_are_detected_and_reported_in_susp_status(tmp_path):
         code = _wait_exit(pid, timeout_s=60.0)
     finally:
         ready.close()
-        try:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-        except (ProcessLookupError, ChildProcessError):
-            pass
+        _reap(pid)
     output = ctrl_out.read_text()
     assert code == 0, output
     decoder = FrameDecoder()
@@ -585,42 +584,28 @@ def test_controller_goes_safe_on_link_down_and_recovers_after_the_debounce(tmp_p
     runner = Runner(args, config, bus_factory=open_controller_bus)
     decoder = FrameDecoder()
     outage: dict = {}
-    handlers = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
-    with can.Bus(interface="virtual", channel=channel) as sensor_bus, \
-            can.Bus(interface="virtual", channel=channel) as observer:
-        sensors = DemoScenario(sensor_bus, ControlMode.SKYHOOK_RA, period_s=config.runtime.period_s,
-                               dropout_at_s=math.inf)
 
-        def take_link_down_once_active_then_stop_once_active_again():
-            phase = "before"
-            give_up = time.monotonic() + 8.0
-            while time.monotonic() < give_up:
-                msg = observer.recv(timeout=0.1)
-                if msg is None or msg.arbitration_id != SUSP_STATUS:
-                    continue
-                state = decoder.decode(SUSP_STATUS, bytes(msg.data))["State"]
-                if phase == "before" and state == ControllerState.ACTIVE:
-                    bus = controller_buses[0]
-                    bus.link_up.clear()
-                    time.sleep(0.3)
-                    bus.link_up.set()
-                    phase = "after"
-                elif phase == "after" and state == ControllerState.ACTIVE:
-                    outage["recovered"] = True
-                    break
-            runner.request_stop(signal.SIGTERM, None)
+    def take_link_down_once_active_then_stop_once_active_again(observer):
+        phase = "before"
+        give_up = time.monotonic() + 8.0
+        while time.monotonic() < give_up:
+            msg = observer.recv(timeout=0.1)
+            if msg is None or msg.arbitration_id != SUSP_STATUS:
+                continue
+            state = decoder.decode(SUSP_STATUS, bytes(msg.data))["State"]
+            if phase == "before" and state == ControllerState.ACTIVE:
+                bus = controller_buses[0]
+                bus.link_up.clear()
+                time.sleep(0.3)
+                bus.link_up.set()
+                phase = "after"
+            elif phase == "after" and state == ControllerState.ACTIVE:
+                outage["recovered"] = True
+                break
+        runner.request_stop(signal.SIGTERM, None)
 
-        watcher = threading.Thread(target=take_link_down_once_active_then_stop_once_active_again, daemon=True)
-        sensors.start()
-        watcher.start()
-        try:
-            assert runner.run() == 0
-        finally:
-            sensors.stop_event.set()
-            sensors.join(timeout=2)
-            watcher.join(timeout=10)
-            for signum, handler in handlers.items():
-                signal.signal(signum, handler)
+    run_with_demo_sensors(runner, config, channel, take_link_down_once_active_then_stop_once_active_again,
+                          watch_timeout_s=10.0)
     assert outage.get("recovered"), runner.core.transitions
     bus = controller_buses[0]
     assert bus.recv_errors >= 1 and runner.receiver.errors == bus.recv_errors
