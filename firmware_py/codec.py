@@ -376,6 +376,10 @@ class FrameEncoder:
         self.codecs = message_codecs(self.db)
         self._by_name = {c.name: c for c in self.codecs.values()}
         self._counters: dict[int, int] = {}
+        # Per frame ID: the latest values (a tuple) and their protected frame per alive counter.
+        # A status that does not change is then one tuple comparison a cycle, not an encode and
+        # a CRC: equal values (==) give equal raw values, so equal bytes.
+        self._memo: dict[int, tuple[tuple, dict[int, bytes]]] = {}
 
     def encode(self, name: str, signals: Mapping[str, float]) -> tuple[int, bytes]:
         """Returns (frame_id, 8 protected bytes). Signals outside their DBC range raise."""
@@ -387,7 +391,16 @@ class FrameEncoder:
         """Physical values in ``codecs[frame_id].value_names`` order: the protected 8 bytes.
         The hot path of the runtime: no dictionary, one generated function."""
         counter = self._next_counter(frame_id)
-        return self._protect(frame_id, self.codecs[frame_id].encode_values(values, counter))
+        values = tuple(values)
+        memo = self._memo.get(frame_id)
+        if memo is None or memo[0] != values:
+            memo = self._memo[frame_id] = (values, {})
+        frames = memo[1]
+        data = frames.get(counter)
+        if data is None:
+            data = frames[counter] = self._protect(frame_id,
+                                                   self.codecs[frame_id].encode_values(values, counter))
+        return data
 
     def _next_counter(self, frame_id: int) -> int:
         counters = self._counters

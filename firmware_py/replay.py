@@ -149,27 +149,15 @@ def _format_suffix(path: Path) -> str:
 # ------------------------------------------------------------------------------------------
 # candump's own output: "(1700000000.123456) vcan0 110#0011223344556677" with an optional " R"
 # or " T". Channel: printable ASCII without spaces (str.split() and bytes.split() agree on it).
+# Matched in place in the read buffer (no bytes object per line); nothing in it but the final
+# newline can match a newline, so a match ends exactly at its line's end.
 _CANDUMP_LINE = re.compile(
     rb"\(([0-9]+\.[0-9]+)\) ([!-~]+) ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#((?:[0-9A-Fa-f]{2}){0,8})"
-    rb"(?: ([RrTt]))?\r?\n?")
+    rb"(?: ([RrTt]))?\r?\n")
 _CAN_ERR_FLAG = 0x20000000
 _CAN_ERR_BUSERROR = 0x00000080
 _RX_MARKS = (None, b"R", b"r")
-
-
-def _candump_fast(line: bytes):
-    """(timestamp, can_id, data, is_extended, is_rx, channel bytes) of a canonical candump line,
-    or None: then python-can's reader decides. Error frames (ID with CAN_ERR_FLAG and
-    CAN_ERR_BUSERROR) also go to python-can."""
-    m = _CANDUMP_LINE.fullmatch(line)
-    if m is None:
-        return None
-    stamp, channel, ident, data, direction = m.groups()
-    can_id = int(ident, 16)
-    if can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR:
-        return None
-    return (float(stamp), can_id & 0x1FFFFFFF, binascii.unhexlify(data), len(ident) > 3,
-            direction in _RX_MARKS, channel)
+_READ_CHUNK = 1 << 20
 
 
 def _candump_slow(line: str) -> can.Message | None:
@@ -182,38 +170,75 @@ def _candump_slow(line: str) -> can.Message | None:
         reader.stop()
 
 
-def _candump_message(parsed) -> can.Message:
-    timestamp, can_id, data, extended, is_rx, channel_bytes = parsed
+def _candump_message(stamp: bytes, channel_bytes: bytes, ident: bytes, data: bytes,
+                     direction: bytes | None) -> can.Message:
     channel = channel_bytes.decode("ascii")
-    return can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=extended,
-                       is_remote_frame=False, is_fd=False, is_rx=is_rx, bitrate_switch=False,
-                       error_state_indicator=False, dlc=len(data), data=bytearray(data),
+    payload = binascii.unhexlify(data)
+    return can.Message(timestamp=float(stamp), arbitration_id=int(ident, 16) & 0x1FFFFFFF,
+                       is_extended_id=len(ident) > 3, is_remote_frame=False, is_fd=False,
+                       is_rx=direction in _RX_MARKS, bitrate_switch=False,
+                       error_state_indicator=False, dlc=len(payload), data=bytearray(payload),
                        channel=int(channel) if channel.isdigit() else channel)
 
 
 def _read_candump(path: Path, report: ReadReport, as_messages: bool) -> Iterator:
-    """Messages (``as_messages``) or replay records (see ``_records``) of a candump log."""
+    """Messages (``as_messages``) or replay records (see ``_records``) of a candump log.
+
+    A line in candump's own form is parsed here and gives exactly what python-can's
+    ``CanutilsLogReader`` gives for it (tests/test_replay.py checks both line by line and across
+    read chunks); error frames (ID with CAN_ERR_FLAG and CAN_ERR_BUSERROR) and every other line
+    go to python-can's reader."""
+    match = _CANDUMP_LINE.match
+    unhexlify = binascii.unhexlify
     with _open_binary(path) as f:
         line_no = 0
-        fast = _candump_fast
-        for raw in f:
-            line_no += 1
-            report.bytes_read += len(raw)
-            parsed = fast(raw)
-            if parsed is not None:
-                if as_messages:
-                    yield _candump_message(parsed)
+        tail = b""
+        while True:
+            chunk = f.read(_READ_CHUNK)
+            report.bytes_read += len(chunk)
+            if chunk:
+                buf = tail + chunk if tail else chunk
+                end = buf.rfind(b"\n") + 1
+                if not end:
+                    tail = buf
+                    continue
+                tail = buf[end:]
+            elif tail:
+                # the last line has no newline: candump's form without one is still candump's
+                buf, tail = tail + b"\n", b""
+                end = len(buf)
+            else:
+                return
+            pos = 0
+            while pos < end:
+                line_no += 1
+                m = match(buf, pos, end)
+                if m is not None:
+                    start, pos = pos, m.end()
+                    stamp, channel, ident, data, direction = m.groups()
+                    can_id = int(ident, 16)
+                    if not (can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR):
+                        if as_messages:
+                            yield _candump_message(stamp, channel, ident, data, direction)
+                        else:
+                            yield (float(stamp), can_id & 0x1FFFFFFF, unhexlify(data),
+                                   len(ident) > 3, False, False)
+                        continue
+                    raw = buf[start:pos]
                 else:
-                    yield (parsed[0], parsed[1], parsed[2], parsed[3], False, False)
-                continue
-            text = raw.decode("utf-8", "replace")
-            try:
-                msg = _candump_slow(text)
-            except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's
-                report.add(f"line {line_no}", f"{type(exc).__name__}: {exc}", text.strip())
-                continue
-            if msg is not None:
-                yield msg if as_messages else _record(msg)
+                    newline = buf.index(b"\n", pos, end) + 1
+                    raw = buf[pos:newline]
+                    pos = newline
+                if not chunk:
+                    raw = raw[:-1]   # the newline added above was not in the file
+                text = raw.decode("utf-8", "replace")
+                try:
+                    msg = _candump_slow(text)
+                except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's
+                    report.add(f"line {line_no}", f"{type(exc).__name__}: {exc}", text.strip())
+                    continue
+                if msg is not None:
+                    yield msg if as_messages else _record(msg)
 
 
 def _record(msg: can.Message) -> tuple:
@@ -435,11 +460,17 @@ class CandumpFrameWriter(can.CanutilsLogWriter):
     attribute traffic per frame (tests/test_replay.py checks the bytes against python-can)."""
 
     def write_frame(self, timestamp: float, frame_id: int, data: bytes) -> None:
+        self.write_frames(timestamp, ((frame_id, data),))
+
+    def write_frames(self, timestamp: float, frames) -> None:
+        """``write_frame`` for each (id, data) of one cycle: the time is formatted once."""
         if self.last_timestamp is None:
             self.last_timestamp = timestamp or 0.0
         if timestamp < self.last_timestamp:
             timestamp = self.last_timestamp
-        self.file.write(f"({timestamp:f}) {self.channel} {frame_id:03X}#{data.hex().upper()} T\n")
+        head = f"({timestamp:f}) {self.channel} "
+        self.file.write("".join([f"{head}{frame_id:03X}#{data.hex().upper()} T\n"
+                                 for frame_id, data in frames]))
 
 
 def open_writer(path: str | os.PathLike, start_timestamp: float, **kwargs: Any) -> can.Listener:
@@ -570,8 +601,7 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
             for t_cycle, frames in cycles:
                 flag_cycles[int(core.faults)] += 1
                 if candump is not None:
-                    for frame_id, data in frames:
-                        candump.write_frame(t_cycle, frame_id, data)
+                    candump.write_frames(t_cycle, frames)
                 elif writer is not None:
                     for frame_id, data in frames:
                         if reuse:

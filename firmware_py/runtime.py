@@ -216,6 +216,7 @@ class ControllerCore:
         self._command_order = None if order == (0, 1, 2, 3) else order
         status_names = self.encoder.codecs[SUSP_STATUS].value_names
         self._status_values: list[float] = [0] * len(status_names)
+        self._status_flags: int | None = None   # the fault bits _status_values holds
         self._status_fault_slots = tuple((int(bit), status_names.index(name))
                                          for bit, name in STATUS_FAULT_SIGNALS)
         self._status_state = status_names.index("State")
@@ -342,14 +343,19 @@ class ControllerCore:
         if self.control_law is not None and frames_ok_now and imu_ok_now and sum(strut_valid) >= 3:
             uses_output = (self.active_mode is not _MODE_SAFE
                            and (self.state is _ACTIVE or self.state is _DEGRADED))
+            health, kinematics = self._law_health, self._kinematics
+            verdicts = (health.ok_now, health.last_fault_t, kinematics.ok_now, kinematics.last_fault_t)
             law_output, law_fed = self._run_law(inputs, t_s, uses_output)
             if law_output is not None:
                 self.last_output = law_output
                 if law_output.kinematics_ok:
-                    self._kinematics.clear()
+                    kinematics.clear()
                 else:
-                    self._kinematics.fault(t_s)
-            if law_output is not None or not law_fed:
+                    kinematics.fault(t_s)
+            # The decision is idempotent on the same causes: it is taken again only when the law
+            # changed one of its verdicts.
+            if (law_output is not None or not law_fed) and verdicts != (
+                    health.ok_now, health.last_fault_t, kinematics.ok_now, kinematics.last_fault_t):
                 self._decide_state(t_s, input_causes + self._law_causes(t_s),
                                    corner_causes + self._kinematics_causes(t_s), strut_valid)
         self._law_fed_previous_cycle = law_fed
@@ -628,12 +634,17 @@ class ControllerCore:
         currents = []
         for i, value in enumerate(law_output.currents_A):
             value = float(value)
-            if not math.isfinite(value):
+            if value - value != 0.0:    # inf or NaN, without a call per corner
                 self.stats.law_nonfinite += 1
                 value = fail_safe
             elif not strut_valid[i]:
                 value = fail_safe
-            currents.append(min(CURRENT_MAX_A, max(0.0, value)))
+            # min(CURRENT_MAX_A, max(0.0, value)), -0.0 included
+            if value >= CURRENT_MAX_A:
+                value = CURRENT_MAX_A
+            elif value <= 0.0:
+                value = 0.0
+            currents.append(value)
         return tuple(currents)
 
     def _encode(self, currents) -> list[tuple[int, bytes]]:
@@ -645,13 +656,16 @@ class ControllerCore:
         cmd = (DAMPER_CMD, encoder.encode_values(DAMPER_CMD, command))
         flags = int(self.faults)
         values = self._status_values
-        for bit, index in self._status_fault_slots:
-            values[index] = 1 if flags & bit else 0
+        if flags != self._status_flags:
+            self._status_flags = flags
+            for bit, index in self._status_fault_slots:
+                values[index] = 1 if flags & bit else 0
         values[self._status_state] = int(self.state)
         values[self._status_mode] = int(self.active_mode)
         values[self._status_overruns] = self._overrun_count
+        lateness = self._lateness
         values[self._status_lateness] = min(LATENESS_MAX_MS,
-                                            max(0.0, self.cycle_lateness_max_s * 1e3))
+                                            max(0.0, (lateness[0][1] if lateness else 0.0) * 1e3))
         status = (SUSP_STATUS, encoder.encode_values(SUSP_STATUS, values))
         frames_out = self.stats.frames_out
         frames_out[DAMPER_CMD] += 1

@@ -96,8 +96,8 @@ class FrameTrigger:
             out = []     # the common case: no cycle due before this frame
         else:
             out = self.advance_to(timestamp)
-        self.core.on_frame(frame_id, data, timestamp, is_extended=is_extended,
-                           is_error_frame=is_error_frame, is_remote=is_remote)
+        # positional: keyword arguments cost a measurable share of a frame's budget
+        self.core.on_frame(frame_id, data, timestamp, is_extended, is_error_frame, is_remote)
         return out
 
     def feed_message(self, msg) -> list[CycleResult]:

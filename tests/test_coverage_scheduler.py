@@ -22,8 +22,9 @@ class RecordingCore:
         self.cycles.append((t_s, kwargs))
         return [(0x200, b"\0" * 8)]
 
-    def on_frame(self, frame_id, data, t_s, **flags):
-        self.frames.append((frame_id, t_s, flags))
+    def on_frame(self, frame_id, data, t_s, is_extended=False, is_error_frame=False, is_remote=False):
+        self.frames.append((frame_id, t_s, {"is_extended": is_extended,
+                                            "is_error_frame": is_error_frame, "is_remote": is_remote}))
 
 
 class FakeClock:

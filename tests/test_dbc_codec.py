@@ -377,11 +377,16 @@ def test_frame_encoder_equals_cantools_plus_autosar_e2e(name, data):
     arguments (data-ID mode BOTH, no counter increment) produce it."""
     db = load_database()
     msg = db.get_message_by_name(name)
-    values = _physical_values(msg, data.draw, beyond=False)
+    # two value sets in a drawn order: the encoder's memo (same values, same counter: same
+    # frame) must never hand out the frame of other values
+    value_sets = [_physical_values(msg, data.draw, beyond=False) for _ in range(2)]
     encoder = FrameEncoder(db)
     start = data.draw(st.integers(0, COUNTER_MODULO - 1))
     encoder._counters[msg.frame_id] = start  # noqa: SLF001
-    for step in range(COUNTER_MODULO + 1):
+    order = data.draw(st.lists(st.integers(0, 1), min_size=2 * COUNTER_MODULO + 2,
+                               max_size=2 * COUNTER_MODULO + 2))
+    for step, which in enumerate(order):
+        values = value_sets[which]
         counter = (start + step) % COUNTER_MODULO
         reference = bytearray(_cantools_encode(msg, values, counter))
         e2e_p01_protect(reference, msg.frame_id, data_id_mode=E2E_P01_DATAID_BOTH,

@@ -1,6 +1,7 @@
 """Offline replay: live equivalence, fault scenarios, determinism, formats, malformed input."""
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import uuid
@@ -463,6 +464,35 @@ def test_candump_reader_equals_python_can_line_by_line(tmp_path_factory, line):
                                            expected.is_extended_id, expected.is_error_frame,
                                            expected.is_remote_frame)
         assert bytes(record[2]) == bytes(expected.data)
+
+
+@settings(max_examples=150, deadline=None)
+@given(lines=st.lists(st.one_of(_canonical_lines, _odd_lines), min_size=1, max_size=12),
+       chunk=st.sampled_from([1, 7, 64, 1 << 20]))
+def test_candump_reader_equals_python_can_across_read_chunks(tmp_path_factory, lines, chunk):
+    """Lines are matched in place in the read buffer: a line split across two reads, a last line
+    without a newline and a gzip file give what python-can gives line by line."""
+    text = "".join(line if line.endswith("\n") else line + "\n" for line in lines[:-1]) + lines[-1]
+    expected = [_python_can(line + "\n") for line in text.split("\n")]
+    if not text.endswith("\n"):
+        expected[-1] = _python_can(text.split("\n")[-1])
+    else:
+        expected.pop()
+    folder = tmp_path_factory.mktemp("chunks")
+    plain, packed = folder / "many.log", folder / "many.log.gz"
+    plain.write_bytes(text.encode("utf-8"))
+    with gzip.open(packed, "wb") as f:
+        f.write(text.encode("utf-8"))
+    for path in (plain, packed):
+        report = rp.ReadReport()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(rp, "_READ_CHUNK", chunk)
+            got = list(rp.read_log(path, report))
+        refused = [i + 1 for i, e in enumerate(expected) if isinstance(e, Exception)]
+        assert [m.position for m in report.malformed] == [f"line {i}" for i in refused]
+        wanted = [e for e in expected if isinstance(e, can.Message)]
+        assert len(got) == len(wanted) and all(map(_same_message, got, wanted))
+        assert report.bytes_read == plain.stat().st_size
 
 
 def test_candump_output_is_byte_identical_to_python_cans_writer(tmp_path, config, small_log):

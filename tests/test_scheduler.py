@@ -15,7 +15,8 @@ class RecordingCore:
     def __init__(self):
         self.events = []
 
-    def on_frame(self, frame_id, data, timestamp, **flags):
+    def on_frame(self, frame_id, data, timestamp, is_extended=False, is_error_frame=False,
+                 is_remote=False):
         self.events.append(("frame", timestamp))
 
     def cycle(self, t_s, lateness_s=0.0, overrun=False, missed_cycles=None):
