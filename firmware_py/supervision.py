@@ -194,7 +194,8 @@ class Supervisor:
             frame_id: tuple((m, m.field_index, m.index, m.scale, m.offset, m.saturation_low,
                              m.saturation_high, m.limit, m.rate_max) for m in monitors)
             for frame_id, monitors in self._by_frame.items()}
-        self._stuck_checked = [m for m in self.signals.values() if m.stuck_checked]
+        # [snapshot, stuck-checked signals whose runs began with it and still wait for motion]
+        self._pending_runs: list[list] = []
         # Whether the latest sensor frame's samples had any plausibility fault.
         self.sample_faults = False
         self.raw: list[int | None] = [None] * len(self.signals)
@@ -300,32 +301,48 @@ class Supervisor:
         # that sample, with these raws, was already checked against the same snapshot).
         if any_changed:
             # A new run snapshots everybody (one snapshot shared by this frame's new runs: it is
-            # only read); a signal whose run goes on checks whether the others of this frame
-            # (the only raws that changed now) moved far enough from its snapshot.
+            # only read). The stuck-checked signals whose runs began with one snapshot wait in
+            # one pending group until the others move far enough from it; a signal whose run
+            # restarts has left its old group (its run_reference is another snapshot).
             snapshot = list(all_raws)
+            starting = []
             for m in monitors:
                 if m.changed:
                     m.run_reference = snapshot
                     m.others_moved = False
+                    if m.stuck_checked:
+                        starting.append(m)
             motion_min = self._stuck_motion_min
-            # Signals whose runs began together share one snapshot (and sit next to each other
-            # in _stuck_checked): which of this frame's signals moved from it is worked out once.
-            reference = movers = None
-            for s in self._stuck_checked:
-                if s.others_moved or s.raw is None or (s.changed and s.frame_id == frame_id):
-                    continue
-                ref = s.run_reference
-                if ref is not reference:
-                    reference = ref
-                    movers = []
-                    for m in monitors:
-                        before = ref[m.index]
-                        if before is not None:
-                            moved = m.raw - before
-                            if moved >= motion_min or -moved >= motion_min:
-                                movers.append(m)
-                if movers and (len(movers) > 1 or movers[0] is not s):
-                    s.others_moved = True
+            still_pending = []
+            for group in self._pending_runs:
+                ref = group[0]
+                # Up to two signals of this frame (the only raws that changed now) that moved far
+                # enough from the group's snapshot: a waiting signal needs one other than itself.
+                first = second = None
+                for m in monitors:
+                    before = ref[m.index]
+                    if before is not None:
+                        moved = m.raw - before
+                        if moved >= motion_min or -moved >= motion_min:
+                            if first is None:
+                                first = m
+                            else:
+                                second = m
+                                break
+                waiting = []
+                for w in group[1]:
+                    if w.run_reference is not ref or w.others_moved:
+                        continue
+                    if first is not None and (second is not None or first is not w):
+                        w.others_moved = True
+                    else:
+                        waiting.append(w)
+                if waiting:
+                    group[1] = waiting
+                    still_pending.append(group)
+            if starting:
+                still_pending.append([snapshot, starting])
+            self._pending_runs = still_pending
         stuck_cycles = self._stuck_cycles
         for m in monitors:
             fault = m.fault

@@ -386,3 +386,81 @@ def test_overruns_flag_count_saturate_and_persisting_overruns_go_safe():
     assert core.state == S.SAFE and "overruns persisting" in core.transitions[-1].cause
     status = cycle(133, lateness_s=0.0, overrun=True, missed_cycles=70_000)
     assert status["OverrunCount"] == 65535
+
+
+# ------------------------------------------------------------------------------------------------
+# The stuck rule against a plain model of its definition (module docstring of supervision.py)
+# ------------------------------------------------------------------------------------------------
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from firmware_py.codec import E2E_SIGNALS, FrameEncoder, load_database  # noqa: E402
+from firmware_py.supervision import PlausibilityFault, Supervisor  # noqa: E402
+
+_SENSOR_FRAMES = (STRUT_POS, IMU_ACCEL, IMU_RATE)
+
+
+class _StuckModel:
+    """Per signal: its run (identical raws), the raws of every signal when the run began, and
+    whether another signal moved by ``motion_min`` raw LSB from those since; checked after every
+    frame that changed anything, against that frame's signals."""
+
+    def __init__(self, names, checked, stuck_cycles, motion_min):
+        self.checked, self.stuck_cycles, self.motion_min = checked, stuck_cycles, motion_min
+        self.raw = dict.fromkeys(names)
+        self.run = dict.fromkeys(names, 0)
+        self.start = {}
+        self.moved = dict.fromkeys(names, False)
+
+    def frame(self, raws: dict) -> set:
+        changed = {n for n, r in raws.items() if r != self.raw[n]}
+        self.raw.update(raws)
+        for n in raws:
+            if n in changed:
+                self.run[n], self.start[n], self.moved[n] = 1, dict(self.raw), False
+            else:
+                self.run[n] += 1
+        if changed:
+            for s in self.checked:
+                if self.raw[s] is None or s in changed:
+                    continue
+                if any(m != s and self.start[s][m] is not None
+                       and abs(r - self.start[s][m]) >= self.motion_min for m, r in raws.items()):
+                    self.moved[s] = True
+        return {n for n in raws if n in self.checked and self.run[n] >= self.stuck_cycles
+                and self.moved[n]}
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.data(), stuck_cycles=st.integers(2, 5), motion_min=st.sampled_from([1.0, 2.0, 3.0]))
+def test_stuck_detection_equals_its_definition(data, stuck_cycles, motion_min):
+    """Random frame orders (frames missing, repeated, in any order) with raws drawn from a few
+    values around mid-range, so runs, restarts, small and large moves all happen: the
+    supervisor's STUCK verdicts are the model's, sample by sample."""
+    checked = ("StrutDefl_FL", "StrutDefl_RR", "AccelZ", "RollRate", "PitchRate")
+    cfg = make_config(stuck_cycles=stuck_cycles, stuck_motion_min=motion_min,
+                      stuck_signals=list(checked))
+    sup = Supervisor(cfg)
+    db = load_database()
+    encoder = FrameEncoder(db)
+    model = _StuckModel(list(sup.signals), set(checked), stuck_cycles, motion_min)
+    order = data.draw(st.lists(st.sampled_from(_SENSOR_FRAMES), min_size=1, max_size=60))
+    for k, frame_id in enumerate(order):
+        msg = db.get_message_by_frame_id(frame_id)
+        monitors = sup.monitors_of(frame_id)
+        steps = data.draw(st.lists(st.sampled_from([0, 0, 0, 1, 3]), min_size=len(monitors),
+                                   max_size=len(monitors)))
+        values = {}
+        raws = {}
+        for m, step in zip(monitors, steps):
+            raw = (m.raw_min + m.raw_max) // 2 + step
+            raws[m.name] = raw
+            values[m.name] = raw * m.scale + m.offset
+        signals = {s.name: values.get(s.name, 0) for s in msg.signals if s.name not in E2E_SIGNALS}
+        _, payload = encoder.encode(msg.name, signals)
+        # 1 ms apart, so no rate is formed across the counter (the model has no rate check)
+        sup.on_frame(frame_id, payload, k * 1e-3)
+        expected = model.frame({m.name: m.raw for m in monitors})
+        assert {m.name: m.raw for m in monitors} == raws
+        got = {m.name for m in monitors if m.fault is PlausibilityFault.STUCK}
+        assert got == expected, (k, got, expected)
