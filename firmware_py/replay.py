@@ -505,7 +505,9 @@ def convert_log(src: str | os.PathLike, dst: str | os.PathLike) -> ReadReport:
 # ------------------------------------------------------------------------------------------
 @dataclass
 class ReplayResult:
-    frames_read: collections.Counter = field(default_factory=collections.Counter)  # ID -> frames
+    # plain dicts where the replay counts per frame or per cycle (a Counter increment costs
+    # three times as much)
+    frames_read: dict[int, int] = field(default_factory=dict)  # ID -> frames
     own_frames_skipped: collections.Counter = field(default_factory=collections.Counter)
     error_frames: int = 0
     remote_frames: int = 0
@@ -515,7 +517,7 @@ class ReplayResult:
     cycles: int = 0
     first_timestamp: float | None = None
     last_timestamp: float | None = None
-    status_flag_cycles: collections.Counter = field(default_factory=collections.Counter)
+    status_flag_cycles: dict[int, int] = field(default_factory=dict)  # SUSP_STATUS fault bits -> cycles
     wall_time_s: float = 0.0
     read: ReadReport = field(default_factory=ReadReport)
     core: Any = None
@@ -568,18 +570,22 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
             n += 1
             if bar is not None and n % PROGRESS_EVERY_FRAMES == 0:
                 bar.update(result.read.bytes_read - bar.n)
-            if error:
-                result.error_frames += 1
-            elif remote:
-                result.remote_frames += 1
-            elif extended:
-                result.extended_frames += 1
+            if error or remote or extended:
+                if error:
+                    result.error_frames += 1
+                elif remote:
+                    result.remote_frames += 1
+                else:
+                    result.extended_frames += 1
+            elif frame_id in own_ids:
+                # not an input; its time stamp (cycle time or reception) is not checked
+                result.own_frames_skipped[frame_id] += 1
+                continue
             else:
-                if frame_id in own_ids:
-                    # not an input; its time stamp (cycle time or reception) is not checked
-                    result.own_frames_skipped[frame_id] += 1
-                    continue
-                frames_read[frame_id] += 1
+                try:
+                    frames_read[frame_id] += 1
+                except KeyError:
+                    frames_read[frame_id] = 1
             if t < last_t:
                 result.backwards_timestamps += 1
                 if result.backwards_timestamps <= MALFORMED_SHOWN:
@@ -599,7 +605,11 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
                                        check=False)
                 candump = writer if isinstance(writer, CandumpFrameWriter) else None
             for t_cycle, frames in cycles:
-                flag_cycles[int(core.faults)] += 1
+                flags = int(core.faults)
+                try:
+                    flag_cycles[flags] += 1
+                except KeyError:
+                    flag_cycles[flags] = 1
                 if candump is not None:
                     candump.write_frames(t_cycle, frames)
                 elif writer is not None:

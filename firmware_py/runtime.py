@@ -48,7 +48,8 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
-                               SUSP_STATUS, E2EStatus, FrameEncoder, load_database)
+                               SUSP_STATUS, E2EStatus, FrameEncoder, load_database,
+                               received_frame_ids, sent_frame_ids)
 from firmware_py.supervision import (ACCEL_SIGNALS, DEADLINE_TOLERANCE_S, RATE_SIGNALS,
                                      STRUT_SIGNALS, DebouncedValidity, Supervisor)
 from firmware_py.types import CORNERS, ControllerState, ControlMode, SupervisedInputs
@@ -105,9 +106,11 @@ class Transition:
 @dataclass
 class RuntimeStats:
     cycles: int = 0
-    frames_in: Counter = field(default_factory=Counter)        # every data frame by ID
-    frames_accepted: Counter = field(default_factory=Counter)  # passed length/CRC/counter
-    frames_out: Counter = field(default_factory=Counter)       # encoded by cycle()/safe_frames()
+    # Counted on the hot path, so plain dicts (a Counter increment costs three times as much);
+    # ControllerCore fills in every ID (and every state) with 0.
+    frames_in: dict = field(default_factory=dict)              # every data frame by ID
+    frames_accepted: dict = field(default_factory=dict)        # passed length/CRC/counter
+    frames_out: dict = field(default_factory=dict)             # encoded by cycle()/safe_frames()
     ignored_ids: Counter = field(default_factory=Counter)      # IDs SUSP does not receive
     error_frames: int = 0
     remote_frames: int = 0
@@ -121,7 +124,7 @@ class RuntimeStats:
     mode_unavailable_cycles: int = 0
     overruns: int = 0                                          # missed deadlines
     bus_errors: Counter = field(default_factory=Counter)       # reason -> events
-    state_cycles: Counter = field(default_factory=Counter)     # ControllerState -> cycles
+    state_cycles: dict = field(default_factory=dict)           # ControllerState -> cycles
     law_errors: int = 0
     law_nonfinite: int = 0
 
@@ -173,7 +176,13 @@ class ControllerCore:
         self.state = ControllerState.INIT
         self.faults = Fault(0)
         self.transitions: list[Transition] = []
-        self.stats = RuntimeStats(e2e=self.supervisor.e2e.counters,
+        received = sorted(received_frame_ids(self.db))
+        sent = sorted(sent_frame_ids(self.db) | {DAMPER_CMD, SUSP_STATUS})
+        self.stats = RuntimeStats(frames_in=dict.fromkeys(received, 0),
+                                  frames_accepted=dict.fromkeys(received, 0),
+                                  frames_out=dict.fromkeys(sent, 0),
+                                  state_cycles=dict.fromkeys(ControllerState, 0),
+                                  e2e=self.supervisor.e2e.counters,
                                   plausibility_by_signal=self.supervisor.plausibility_counts)
         self.last_output = None
         self.last_currents_A: tuple[float, float, float, float] = (self.fail_safe_current_A,) * 4

@@ -265,6 +265,10 @@ class Supervisor:
         all_raws = self.raw
         any_changed = False
         faulted = False
+        stuck_cycles = self._stuck_cycles
+        # Samples whose verdict is not plausible yet: a fault, or a run long enough to be stuck
+        # (decided after the stuck bookkeeping below). The others are settled in this loop.
+        unsettled = []
         # The per-signal constants come from one precomputed tuple per frame: attribute lookups
         # on the monitors are a large part of this function's cost.
         for (m, field_index, index, scale, offset, saturation_low, saturation_high, limit,
@@ -277,10 +281,10 @@ class Supervisor:
             m.physical = physical
             all_raws[index] = raw
             if raw == previous_raw:
-                m.same_count += 1
+                run = m.same_count = m.same_count + 1
                 m.changed = False
             else:
-                m.same_count = 1
+                run = m.same_count = 1
                 m.changed = any_changed = True
             if raw <= saturation_low or raw >= saturation_high:
                 m.fault = _SATURATION
@@ -288,13 +292,19 @@ class Supervisor:
             elif physical > limit or -physical > limit:
                 m.fault = _RANGE
                 faulted = True
+            # -(a - b) is exactly b - a in IEEE arithmetic: both directions of one difference
             elif dt is not None and previous_raw is not None and (
-                    physical - previous_physical > rate_max * dt
-                    or previous_physical - physical > rate_max * dt):
+                    (step := physical - previous_physical) > (bound := rate_max * dt)
+                    or -step > bound):
                 m.fault = _RATE
                 faulted = True
             else:
                 m.fault = None
+                if run < stuck_cycles:
+                    m.validity.ok_now = True
+                    m.last_plausible = physical
+                    continue
+            unsettled.append(m)
         # A frame whose raws all repeat cannot complete anybody's motion, so the stuck
         # bookkeeping is skipped: a signal still waiting for motion began its run either after
         # this frame's previous sample (its snapshot holds these very raws) or before it (and
@@ -343,11 +353,10 @@ class Supervisor:
             if starting:
                 still_pending.append([snapshot, starting])
             self._pending_runs = still_pending
-        stuck_cycles = self._stuck_cycles
-        for m in monitors:
+        for m in unsettled:
             fault = m.fault
             if fault is None:
-                if m.same_count >= stuck_cycles and m.others_moved and m.stuck_checked:
+                if m.others_moved and m.stuck_checked:
                     fault = m.fault = _STUCK
                     faulted = True
                 else:

@@ -177,7 +177,7 @@ def record_sensor_traffic(config, duration_s: float, seed: int = 1, mode=None,
             _say(progress, f"recorded {k * period:.0f} of {duration_s:.0f} s of traffic")
     active = core.stats.state_cycles
     source = (f"VehiclePlant closed loop with ControllerCore ({mode.cli_name}), {track.name} at "
-              f"{speed:g} km/h, seed {seed}; controller states {dict((s.name, n) for s, n in active.items())}; "
+              f"{speed:g} km/h, seed {seed}; controller states {dict((s.name, n) for s, n in active.items() if n)}; "
               f"recorded in {time.perf_counter() - t_wall:.1f} s")
     return SensorTraffic(period, cycles, frames, source)
 
@@ -442,7 +442,7 @@ def bench_clock_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
     out["cycle_call_us"] = _percentiles(compute, 1e6)
     out["idle_gc_collections"] = trigger.idle_collections
     out["feeder_late_max_ms"] = feeder.late_max_s * 1e3
-    out["controller_states"] = {s.name: n for s, n in core.stats.state_cycles.items()}
+    out["controller_states"] = {s.name: n for s, n in core.stats.state_cycles.items() if n}
     return out
 
 
@@ -694,7 +694,7 @@ def bench_stages(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict
             "stages_not_timed": [name for name, s in stages.items() if not s["mean"] > 0.0],
             "instrumented_total_us": _percentiles(np.asarray(totals, float) * 1e-3),
             "timed_calls_per_cycle": {k: v / max(1, len(per_cycle)) for k, v in sorted(timer.calls.items())},
-            "controller_states": {s.name: n for s, n in core.stats.state_cycles.items()}}
+            "controller_states": {s.name: n for s, n in core.stats.state_cycles.items() if n}}
 
 
 # ------------------------------------------------------------------------------------------

@@ -199,26 +199,39 @@ class ForceAllocator:
         sf_r = (beta_f * s + beta_r * (1.0 - s)) * inv_l
         sf_w = (beta_f - beta_r) * inv_l
         inv_df, inv_dr = 1.0 / d_front, 1.0 / d_rear
-        r0, r1, r2, r3 = inv
         # F_fl = (y2 S_f - R_f) / d_front, F_fr = (R_f - y1 S_f) / d_front
-        r0[0], r0[1], r0[2], r0[3] = (y2 * sf_h * inv_df, y2 * sf_p * inv_df, (y2 * sf_r - s) * inv_df,
-                                      (y2 * sf_w - 1.0) * inv_df)
-        r1[0], r1[1], r1[2], r1[3] = (-y1 * sf_h * inv_df, -y1 * sf_p * inv_df, (s - y1 * sf_r) * inv_df,
-                                      (1.0 - y1 * sf_w) * inv_df)
+        a00, a01, a02, a03 = (y2 * sf_h * inv_df, y2 * sf_p * inv_df, (y2 * sf_r - s) * inv_df,
+                              (y2 * sf_w - 1.0) * inv_df)
+        a10, a11, a12, a13 = (-y1 * sf_h * inv_df, -y1 * sf_p * inv_df, (s - y1 * sf_r) * inv_df,
+                              (1.0 - y1 * sf_w) * inv_df)
         # S_r = F_h - S_f; F_rl = (y4 S_r - R_r) / d_rear, F_rr = (R_r - y3 S_r) / d_rear
         sr_h, sr_p, sr_r, sr_w = 1.0 - sf_h, -sf_p, -sf_r, -sf_w
         q = 1.0 - s
-        r2[0], r2[1], r2[2], r2[3] = (y4 * sr_h * inv_dr, y4 * sr_p * inv_dr, (y4 * sr_r - q) * inv_dr,
-                                      (y4 * sr_w + 1.0) * inv_dr)
-        r3[0], r3[1], r3[2], r3[3] = (-y3 * sr_h * inv_dr, -y3 * sr_p * inv_dr, (q - y3 * sr_r) * inv_dr,
-                                      (-1.0 - y3 * sr_w) * inv_dr)
+        a20, a21, a22, a23 = (y4 * sr_h * inv_dr, y4 * sr_p * inv_dr, (y4 * sr_r - q) * inv_dr,
+                              (y4 * sr_w + 1.0) * inv_dr)
+        a30, a31, a32, a33 = (-y3 * sr_h * inv_dr, -y3 * sr_p * inv_dr, (q - y3 * sr_r) * inv_dr,
+                              (-1.0 - y3 * sr_w) * inv_dr)
+        r0, r1, r2, r3 = inv
+        r0[:] = a00, a01, a02, a03
+        r1[:] = a10, a11, a12, a13
+        r2[:] = a20, a21, a22, a23
+        r3[:] = a30, a31, a32, a33
         norm_a = max(1.0 + abs(x1) + abs(y1) * (1.0 + q), 1.0 + abs(x2) + abs(y2) * (1.0 + q),
                      1.0 + abs(x3) + abs(y3) * (1.0 + s), 1.0 + abs(x4) + abs(y4) * (1.0 + s))
+        # largest column sum of |inverse| (cond_1), in the column order 0..3
         norm_inv = 0.0
-        for j in range(4):
-            col = abs(r0[j]) + abs(r1[j]) + abs(r2[j]) + abs(r3[j])
-            if col > norm_inv:
-                norm_inv = col
+        col = abs(a00) + abs(a10) + abs(a20) + abs(a30)
+        if col > norm_inv:
+            norm_inv = col
+        col = abs(a01) + abs(a11) + abs(a21) + abs(a31)
+        if col > norm_inv:
+            norm_inv = col
+        col = abs(a02) + abs(a12) + abs(a22) + abs(a32)
+        if col > norm_inv:
+            norm_inv = col
+        col = abs(a03) + abs(a13) + abs(a23) + abs(a33)
+        if col > norm_inv:
+            norm_inv = col
         self.condition = norm_a * norm_inv
         return self.condition <= self.condition_max
 

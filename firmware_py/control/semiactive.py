@@ -35,7 +35,8 @@ from firmware_py.damper import DamperCharacteristic
 
 
 class SemiActiveRealiser:
-    __slots__ = ("damper", "c_min", "c_max", "v_eps", "_inv_v_eps", "_c_span", "degressive_knee", "_span_force")
+    __slots__ = ("damper", "c_min", "c_max", "v_eps", "_inv_v_eps", "_c_span", "degressive_knee", "_span_force",
+                 "_mr_nominal", "_current_for_wheel_coefficient")
 
     def __init__(self, damper: DamperCharacteristic, v_eps_m_per_s: float, degressive_knee_m_per_s: float = 0.0):
         if not v_eps_m_per_s > 0.0:
@@ -50,6 +51,9 @@ class SemiActiveRealiser:
         self._c_span = self.c_max - self.c_min
         self.degressive_knee = float(degressive_knee_m_per_s)
         self._span_force = self._c_span * self.degressive_knee
+        # the damper is frozen: its nominal ratio and inverse map are bound once
+        self._mr_nominal = damper.motion_ratio_nominal
+        self._current_for_wheel_coefficient = damper.current_for_wheel_coefficient
 
     def coefficient_cap(self, v_rel: float) -> float:
         """Largest coefficient commanded at this v_rel (c_max without a degressive knee)."""
@@ -88,7 +92,9 @@ class SemiActiveRealiser:
 
     def current_for_coefficient(self, c_wheel: float, motion_ratio: float) -> float:
         """Current for a wheel-side coefficient at the instantaneous motion ratio (clamped)."""
-        return self.damper.current_for_damper_coefficient(c_wheel / (motion_ratio * motion_ratio))
+        # damper.current_for_damper_coefficient(c_wheel / MR²), one call level less
+        mr = self._mr_nominal
+        return self._current_for_wheel_coefficient(c_wheel / (motion_ratio * motion_ratio) * mr * mr)
 
     def delivered_wheel_coefficient(self, current_A: float, motion_ratio: float) -> float:
         """Forward map: wheel-side coefficient that a current gives at the motion ratio."""

@@ -161,8 +161,9 @@ def build_map(geometry: GeometryConfig, step_m: float = DEFAULT_STEP_M, seed: in
 # Runtime lookup
 # ------------------------------------------------------------------------------------------
 class _AxleTable:
-    """One axle's tables as flat Python lists (fast indexing, no numpy in the hot path)."""
-    __slots__ = ("d0", "inv_step", "last", "n", "wheel", "rc_x", "rc_y", "rc_z")
+    """One axle's tables as Python lists of float tuples, one tuple per grid node (no numpy in
+    the hot path; one index and one unpacking per node instead of an index per value)."""
+    __slots__ = ("d0", "inv_step", "last", "n", "wheel", "rc")
 
     def __init__(self, grid: np.ndarray, wheel: np.ndarray, rc: np.ndarray) -> None:
         steps = np.diff(grid)
@@ -172,10 +173,10 @@ class _AxleTable:
         self.d0 = float(grid[0])
         self.inv_step = float((self.n - 1) / (grid[-1] - grid[0]))
         self.last = float(self.n - 1)
-        self.wheel = [float(v) for v in wheel.reshape(-1)]
-        self.rc_x = [float(v) for v in rc[:, :, 0].reshape(-1)]
-        self.rc_y = [float(v) for v in rc[:, :, 1].reshape(-1)]
-        self.rc_z = [float(v) for v in rc[:, :, 2].reshape(-1)]
+        # wheel[i]: the left corner's (tc x, y, z, travel, motion ratio) at node i;
+        # rc[i * n + j]: the roll centre (x, y, z) at left node i, right node j
+        self.wheel = [tuple(float(v) for v in row) for row in wheel]
+        self.rc = [tuple(float(v) for v in node) for node in rc.reshape(-1, 3)]
 
 
 class RollCentreMap:
@@ -242,33 +243,33 @@ def _lookup_axle(t: _AxleTable, d_left: float, d_right: float, rc: list, tc_left
     ok = ok_left and ok_right
 
     w = t.wheel
-    b, c = i * _NW, i * _NW + _NW
-    a = w[b]; tc_left[0] = a + fl * (w[c] - a)
-    a = w[b + 1]; tc_left[1] = a + fl * (w[c + 1] - a)
-    a = w[b + 2]; tc_left[2] = a + fl * (w[c + 2] - a)
-    a = w[b + 3]; travel[k] = a + fl * (w[c + 3] - a)
-    a = w[b + 4]; ratio[k] = a + fl * (w[c + 4] - a)
+    a0, a1, a2, a3, a4 = w[i]
+    b0, b1, b2, b3, b4 = w[i + 1]
+    tc_left[0] = a0 + fl * (b0 - a0)
+    tc_left[1] = a1 + fl * (b1 - a1)
+    tc_left[2] = a2 + fl * (b2 - a2)
+    travel[k] = a3 + fl * (b3 - a3)
+    ratio[k] = a4 + fl * (b4 - a4)
     # Right corner: the mirror image of the left one at its own deflection.
-    b, c = j * _NW, j * _NW + _NW
-    a = w[b]; tc_right[0] = a + fr * (w[c] - a)
-    a = w[b + 1]; tc_right[1] = -(a + fr * (w[c + 1] - a))
-    a = w[b + 2]; tc_right[2] = a + fr * (w[c + 2] - a)
-    a = w[b + 3]; travel[k + 1] = a + fr * (w[c + 3] - a)
-    a = w[b + 4]; ratio[k + 1] = a + fr * (w[c + 4] - a)
+    a0, a1, a2, a3, a4 = w[j]
+    b0, b1, b2, b3, b4 = w[j + 1]
+    tc_right[0] = a0 + fr * (b0 - a0)
+    tc_right[1] = -(a1 + fr * (b1 - a1))
+    tc_right[2] = a2 + fr * (b2 - a2)
+    travel[k + 1] = a3 + fr * (b3 - a3)
+    ratio[k + 1] = a4 + fr * (b4 - a4)
 
-    n = t.n
-    i00 = i * n + j     # node (i, j); i + 1 is the next left node (stride n), j + 1 the next right
-    i10 = i00 + n
+    nodes = t.rc
+    i00 = i * t.n + j   # node (i, j); i + 1 is the next left node (stride n), j + 1 the next right
+    i10 = i00 + t.n
+    x00, y00, z00 = nodes[i00]
+    x10, y10, z10 = nodes[i10]
+    x01, y01, z01 = nodes[i00 + 1]
+    x11, y11, z11 = nodes[i10 + 1]
     g = fl * fr
-    tbl = t.rc_x
-    r00, r10, r01, r11 = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
-    rc[0] = r00 + fl * (r10 - r00) + fr * (r01 - r00) + g * (r11 - r10 - r01 + r00)
-    tbl = t.rc_y
-    r00, r10, r01, r11 = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
-    rc[1] = r00 + fl * (r10 - r00) + fr * (r01 - r00) + g * (r11 - r10 - r01 + r00)
-    tbl = t.rc_z
-    r00, r10, r01, r11 = tbl[i00], tbl[i10], tbl[i00 + 1], tbl[i10 + 1]
-    rc[2] = r00 + fl * (r10 - r00) + fr * (r01 - r00) + g * (r11 - r10 - r01 + r00)
+    rc[0] = x00 + fl * (x10 - x00) + fr * (x01 - x00) + g * (x11 - x10 - x01 + x00)
+    rc[1] = y00 + fl * (y10 - y00) + fr * (y01 - y00) + g * (y11 - y10 - y01 + y00)
+    rc[2] = z00 + fl * (z10 - z00) + fr * (z01 - z00) + g * (z11 - z10 - z01 + z00)
     return ok
 
 
