@@ -149,14 +149,16 @@ def _format_suffix(path: Path) -> str:
 # ------------------------------------------------------------------------------------------
 # candump's own output: "(1700000000.123456) vcan0 110#0011223344556677" with an optional " R"
 # or " T". Channel: printable ASCII without spaces (str.split() and bytes.split() agree on it).
-# Matched in place in the read buffer (no bytes object per line); nothing in it but the final
-# newline can match a newline, so a match ends exactly at its line's end.
-_CANDUMP_LINE = re.compile(
+# Nothing in the first branch but its final newline can match a newline, so it matches whole
+# lines only; any other line is the second branch. One findall over a read buffer therefore
+# gives every line in order, as a tuple of groups (no match object, no bytes object per line):
+# a canonical line has its time stamp, any other line only its text (the last group).
+_CANDUMP_LINES = re.compile(
     rb"\(([0-9]+\.[0-9]+)\) ([!-~]+) ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#((?:[0-9A-Fa-f]{2}){0,8})"
-    rb"(?: ([RrTt]))?\r?\n")
+    rb"(?: ([RrTt]))?\r?\n|([^\n]*)\n")
 _CAN_ERR_FLAG = 0x20000000
 _CAN_ERR_BUSERROR = 0x00000080
-_RX_MARKS = (None, b"R", b"r")
+_RX_MARKS = (b"", b"R", b"r")
 _READ_CHUNK = 1 << 20
 
 
@@ -188,7 +190,7 @@ def _read_candump(path: Path, report: ReadReport, as_messages: bool) -> Iterator
     ``CanutilsLogReader`` gives for it (tests/test_replay.py checks both line by line and across
     read chunks); error frames (ID with CAN_ERR_FLAG and CAN_ERR_BUSERROR) and every other line
     go to python-can's reader."""
-    match = _CANDUMP_LINE.match
+    lines_of = _CANDUMP_LINES.findall
     unhexlify = binascii.unhexlify
     with _open_binary(path) as f:
         line_no = 0
@@ -209,13 +211,9 @@ def _read_candump(path: Path, report: ReadReport, as_messages: bool) -> Iterator
                 end = len(buf)
             else:
                 return
-            pos = 0
-            while pos < end:
+            for stamp, channel, ident, data, direction, other in lines_of(buf, 0, end):
                 line_no += 1
-                m = match(buf, pos, end)
-                if m is not None:
-                    start, pos = pos, m.end()
-                    stamp, channel, ident, data, direction = m.groups()
+                if stamp:
                     can_id = int(ident, 16)
                     if not (can_id & _CAN_ERR_FLAG and can_id & _CAN_ERR_BUSERROR):
                         if as_messages:
@@ -224,14 +222,11 @@ def _read_candump(path: Path, report: ReadReport, as_messages: bool) -> Iterator
                             yield (float(stamp), can_id & 0x1FFFFFFF, unhexlify(data),
                                    len(ident) > 3, False, False)
                         continue
-                    raw = buf[start:pos]
+                    # an error frame: python-can's reader makes the Message
+                    text = f"({stamp.decode()}) {channel.decode()} {ident.decode()}#{data.decode()}"
+                    text += f" {direction.decode()}\n" if direction else "\n"
                 else:
-                    newline = buf.index(b"\n", pos, end) + 1
-                    raw = buf[pos:newline]
-                    pos = newline
-                if not chunk:
-                    raw = raw[:-1]   # the newline added above was not in the file
-                text = raw.decode("utf-8", "replace")
+                    text = other.decode("utf-8", "replace") + ("\n" if chunk else "")
                 try:
                     msg = _candump_slow(text)
                 except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's

@@ -432,10 +432,12 @@ class _StuckModel:
 
 
 @settings(max_examples=150, deadline=None)
-@given(data=st.data(), stuck_cycles=st.integers(2, 5), motion_min=st.sampled_from([1.0, 2.0, 3.0]))
+@given(data=st.data(), stuck_cycles=st.sampled_from([2, 3, 5, 40]),
+       motion_min=st.sampled_from([1.0, 2.0, 3.0]))
 def test_stuck_detection_equals_its_definition(data, stuck_cycles, motion_min):
     """Random frame orders (frames missing, repeated, in any order) with raws drawn from a few
-    values around mid-range, so runs, restarts, small and large moves all happen: the
+    values around mid-range, some signals frozen, so runs, restarts, long waits (more samples
+    than a pending group holds before it is worked out), small and large moves all happen: the
     supervisor's STUCK verdicts are the model's, sample by sample."""
     checked = ("StrutDefl_FL", "StrutDefl_RR", "AccelZ", "RollRate", "PitchRate")
     cfg = make_config(stuck_cycles=stuck_cycles, stuck_motion_min=motion_min,
@@ -444,23 +446,61 @@ def test_stuck_detection_equals_its_definition(data, stuck_cycles, motion_min):
     db = load_database()
     encoder = FrameEncoder(db)
     model = _StuckModel(list(sup.signals), set(checked), stuck_cycles, motion_min)
-    order = data.draw(st.lists(st.sampled_from(_SENSOR_FRAMES), min_size=1, max_size=60))
+    # each signal moves until its own frame index, then holds its value
+    freeze_at = {name: data.draw(st.one_of(st.none(), st.integers(0, 160)), label=f"freeze {name}")
+                 for name in sorted(sup.signals)}
+    order = data.draw(st.lists(st.sampled_from(_SENSOR_FRAMES), min_size=1, max_size=160))
     for k, frame_id in enumerate(order):
         msg = db.get_message_by_frame_id(frame_id)
         monitors = sup.monitors_of(frame_id)
         steps = data.draw(st.lists(st.sampled_from([0, 0, 0, 1, 3]), min_size=len(monitors),
                                    max_size=len(monitors)))
-        values = {}
-        raws = {}
-        for m, step in zip(monitors, steps):
-            raw = (m.raw_min + m.raw_max) // 2 + step
-            raws[m.name] = raw
-            values[m.name] = raw * m.scale + m.offset
-        signals = {s.name: values.get(s.name, 0) for s in msg.signals if s.name not in E2E_SIGNALS}
-        _, payload = encoder.encode(msg.name, signals)
-        # 1 ms apart, so no rate is formed across the counter (the model has no rate check)
-        sup.on_frame(frame_id, payload, k * 1e-3)
+        steps = [step if freeze_at[m.name] is None or k < freeze_at[m.name]
+                 else (m.raw - (m.raw_min + m.raw_max) // 2 if m.raw is not None else 0)
+                 for m, step in zip(monitors, steps)]
+        raws = {m.name: (m.raw_min + m.raw_max) // 2 + step for m, step in zip(monitors, steps)}
+        got = _send_raws(sup, encoder, msg, raws, k)
         expected = model.frame({m.name: m.raw for m in monitors})
         assert {m.name: m.raw for m in monitors} == raws
-        got = {m.name for m in monitors if m.fault is PlausibilityFault.STUCK}
         assert got == expected, (k, got, expected)
+
+
+def _send_raws(sup, encoder, msg, raws: dict, k: int) -> set:
+    """One frame with these raw values (others 0) at k ms; the names now judged stuck."""
+    monitors = sup.monitors_of(msg.frame_id)
+    values = {m.name: raws[m.name] * m.scale + m.offset for m in monitors}
+    signals = {s.name: values.get(s.name, 0) for s in msg.signals if s.name not in E2E_SIGNALS}
+    _, payload = encoder.encode(msg.name, signals)
+    # 1 ms apart, so no rate is formed across the counter (the model has no rate check)
+    sup.on_frame(msg.frame_id, payload, k * 1e-3)
+    return {m.name for m in monitors if m.fault is PlausibilityFault.STUCK}
+
+
+def test_stuck_motion_early_in_a_long_run_still_counts():
+    """The body rates frozen from their first frame on; the accelerations move once by 3 LSB,
+    then only wiggle by 1 LSB (changes, no motion) for longer than a pending group holds
+    samples, then rest: the rates' runs saw another signal move, so they are stuck once long
+    enough, as the model says. (The struts' runs began before any acceleration was received, so
+    for them nothing moved.)"""
+    cfg = make_config(stuck_cycles=40, stuck_motion_min=2.0)
+    sup = Supervisor(cfg)
+    db = load_database()
+    encoder = FrameEncoder(db)
+    model = _StuckModel(list(sup.signals), set(cfg.supervision.stuck_signals), 40, 2.0)
+    mid = {name: (m.raw_min + m.raw_max) // 2 for name, m in sup.signals.items()}
+    k = 0
+    stuck_seen = set()
+    for round_ in range(70):
+        for frame_id in _SENSOR_FRAMES:
+            msg = db.get_message_by_frame_id(frame_id)
+            raws = {}
+            for m in sup.monitors_of(frame_id):
+                raw = mid[m.name]
+                if frame_id == IMU_ACCEL and 1 <= round_ < 50:
+                    raw += 3 if round_ == 1 else round_ % 2     # one move, then wiggles
+                raws[m.name] = raw
+            got = _send_raws(sup, encoder, msg, raws, k)
+            assert got == model.frame(raws), (k, got)
+            stuck_seen |= got
+            k += 1
+    assert stuck_seen == {"RollRate", "PitchRate"}
