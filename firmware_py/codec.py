@@ -367,6 +367,14 @@ def _library_defaults_usable() -> bool:
 _LIBRARY_DEFAULTS = _library_defaults_usable()
 
 
+def _p01_check_explicit(data: bytearray, frame_id: int) -> bool:
+    return e2e_p01_check(data, frame_id, data_id_mode=E2E_P01_DATAID_BOTH)
+
+
+# the check the receiver calls: the library's defaults when they are this project's settings
+_p01_check = e2e_p01_check if _LIBRARY_DEFAULTS else _p01_check_explicit
+
+
 class FrameEncoder:
     """Encodes and E2E-protects the frames of one sender; one alive counter per frame ID."""
 
@@ -459,8 +467,7 @@ class E2EReceiver:
         if len(buffer) != len(data):
             buffer = self._buffer = bytearray(len(data))
         buffer[:] = data
-        if not (e2e_p01_check(buffer, frame_id) if _LIBRARY_DEFAULTS else
-                e2e_p01_check(buffer, frame_id, data_id_mode=E2E_P01_DATAID_BOTH)):
+        if not _p01_check(buffer, frame_id):
             stats.wrong_crc += 1
             self._note_corrupt(frame_id)
             return E2EStatus.WRONG_CRC

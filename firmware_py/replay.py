@@ -464,8 +464,10 @@ class CandumpFrameWriter(can.CanutilsLogWriter):
         if timestamp < self.last_timestamp:
             timestamp = self.last_timestamp
         head = f"({timestamp:f}) {self.channel} "
-        self.file.write("".join([f"{head}{frame_id:03X}#{data.hex().upper()} T\n"
-                                 for frame_id, data in frames]))
+        text = ""
+        for frame_id, data in frames:
+            text += f"{head}{frame_id:03X}#{data.hex().upper()} T\n"
+        self.file.write(text)
 
 
 def open_writer(path: str | os.PathLike, start_timestamp: float, **kwargs: Any) -> can.Listener:
@@ -549,6 +551,8 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
     own_ids = sent_frame_ids(core.db)
     records = _records(in_path, result.read)
     feed = trigger.feed
+    core_on_frame = core.on_frame
+    next_cycle_t = None
     bar = _progress_bar(in_path, progress)
     writer = None
     candump = None
@@ -590,7 +594,12 @@ def replay(in_path: str | os.PathLike, out_path: str | os.PathLike | None, confi
             last_t = t
             if result.first_timestamp is None:
                 result.first_timestamp = t
+            if next_cycle_t is not None and next_cycle_t > t:
+                # FrameTrigger.feed's common case (no cycle due before this frame), inline
+                core_on_frame(frame_id, data, t, extended, error, remote)
+                continue
             cycles = feed(frame_id, data, t, extended, error, remote)
+            next_cycle_t = trigger.next_cycle_time
             if not cycles:
                 continue
             if writer is None and out_path is not None:

@@ -244,18 +244,16 @@ class ControllerCore:
     def on_frame(self, frame_id: int, data: bytes, timestamp: float, is_extended: bool = False,
                  is_error_frame: bool = False, is_remote: bool = False) -> None:
         stats = self.stats
-        if is_error_frame:
-            stats.error_frames += 1
-            self.report_bus_error(timestamp, "error frame")
-            return
-        if is_remote:
-            stats.remote_frames += 1
-            return
-        if is_extended:
-            stats.extended_frames += 1
-            return
-        if frame_id not in self._received_ids:
-            stats.ignored_ids[frame_id] += 1
+        if is_error_frame or is_remote or is_extended or frame_id not in self._received_ids:
+            if is_error_frame:
+                stats.error_frames += 1
+                self.report_bus_error(timestamp, "error frame")
+            elif is_remote:
+                stats.remote_frames += 1
+            elif is_extended:
+                stats.extended_frames += 1
+            else:
+                stats.ignored_ids[frame_id] += 1
             return
         stats.frames_in[frame_id] += 1
         # bytes, bytearray or memoryview: the supervisor copies nothing it keeps

@@ -182,7 +182,9 @@ class ControlLaw:
         struts.update(inputs.strut_defl_m, inputs.strut_valid)
         held = struts.deflection_held
         lk = self.rc_map.lookup(held[0], held[1], held[2], held[3], out=self.lookup_result)
-        self._lost = lost = lost_corner_index(inputs.strut_valid)
+        valid = inputs.strut_valid
+        self._lost = lost = (NO_CORNER_LOST if valid[0] and valid[1] and valid[2] and valid[3]
+                             else lost_corner_index(valid))
         self.body.update(inputs.accel_m_per_s2, inputs.rate_rad_per_s, lk.wheel_travel_m, lost)
         v_rel = self.output.v_rel_m_per_s
         struts.relative_velocity(lk.motion_ratio, v_rel)
@@ -290,7 +292,7 @@ class ControlLaw:
         step_max = self.current_step_max_A
         if self._have_previous and step_max > 0.0:
             for j in range(4):
-                currents[j] = slew_limit(currents[j], previous[j], step_max)
-        for j in range(4):
-            previous[j] = currents[j]
+                currents[j] = previous[j] = slew_limit(currents[j], previous[j], step_max)
+        else:
+            previous[:] = currents
         self._have_previous = True
