@@ -38,6 +38,9 @@ ESSENTIAL_FRAMES = (STRUT_POS, IMU_ACCEL, IMU_RATE)
 # Floating point cycle times (k * period) minus reception times must not turn "exactly three
 # cycles" into "more than three cycles".
 DEADLINE_TOLERANCE_S = 1e-6
+# Logged samples after which every waiting run is checked and the motion log starts afresh
+# (bounds its memory whatever stuck_cycles is).
+_MOTION_LOG_MAX = 256
 
 
 class PlausibilityFault(enum.Enum):
@@ -100,6 +103,7 @@ class SignalMonitor:
     fault: PlausibilityFault | None = None
     same_count: int = 0
     run_reference: list = field(default_factory=list)   # all raws when the current run began
+    checked_upto: int = 0      # motion-log position from which the current run is not checked
     others_moved: bool = False
     field_index: int = 0       # position in the frame's decoded raw tuple (DBC signal order)
     saturation_low: int = 0    # raw <= this, or >= saturation_high: saturated (margin included)
@@ -194,8 +198,14 @@ class Supervisor:
             frame_id: tuple((m, m.field_index, m.index, m.scale, m.offset, m.saturation_low,
                              m.saturation_high, m.limit, m.rate_max) for m in monitors)
             for frame_id, monitors in self._by_frame.items()}
-        # [snapshot, stuck-checked signals whose runs began with it and still wait for motion]
-        self._pending_runs: list[list] = []
+        self._stuck_checked = [m for m in self.signals.values() if m.stuck_checked]
+        # Every frame that changed a raw since the log was last cleared: (fields, raws), where
+        # fields are the (field index, index in raw, monitor) of the frame's supervised signals.
+        # A run is checked against it only when it is long enough to be judged stuck.
+        self._motion_log: list[tuple] = []
+        self._motion_log_base = 0      # log position of _motion_log[0]
+        self._motion_fields = {frame_id: tuple((m.field_index, m.index, m) for m in monitors)
+                               for frame_id, monitors in self._by_frame.items()}
         # Whether the latest sensor frame's samples had any plausibility fault.
         self.sample_faults = False
         self.raw: list[int | None] = [None] * len(self.signals)
@@ -305,58 +315,34 @@ class Supervisor:
                     m.last_plausible = physical
                     continue
             unsettled.append(m)
-        # A frame whose raws all repeat cannot complete anybody's motion, so the stuck
-        # bookkeeping is skipped: a signal still waiting for motion began its run either after
-        # this frame's previous sample (its snapshot holds these very raws) or before it (and
-        # that sample, with these raws, was already checked against the same snapshot).
+        # A frame whose raws all repeat cannot complete anybody's motion, so it is not logged:
+        # a signal still waiting for motion began its run either after this frame's previous
+        # sample (its snapshot holds these very raws) or before it (and that sample, with these
+        # raws, is in the log already).
         if any_changed:
-            # A new run snapshots everybody (one snapshot shared by this frame's new runs: it is
-            # only read). The stuck-checked signals whose runs began with one snapshot wait in
-            # one pending group until the others move far enough from it; a signal whose run
-            # restarts has left its old group (its run_reference is another snapshot).
-            snapshot = list(all_raws)
-            starting = []
+            log = self._motion_log
+            log.append((self._motion_fields[frame_id], raws))
+            # A run that begins now is checked from the next logged sample on; the runs of this
+            # frame's unchanged signals go on and see this one.
+            after = self._motion_log_base + len(log)
+            snapshot = None
             for m in monitors:
                 if m.changed:
+                    if snapshot is None:
+                        snapshot = list(all_raws)   # shared by this frame's new runs: only read
                     m.run_reference = snapshot
+                    m.checked_upto = after
                     m.others_moved = False
-                    if m.stuck_checked:
-                        starting.append(m)
-            motion_min = self._stuck_motion_min
-            still_pending = []
-            for group in self._pending_runs:
-                ref = group[0]
-                # Up to two signals of this frame (the only raws that changed now) that moved far
-                # enough from the group's snapshot: a waiting signal needs one other than itself.
-                first = second = None
-                for m in monitors:
-                    before = ref[m.index]
-                    if before is not None:
-                        moved = m.raw - before
-                        if moved >= motion_min or -moved >= motion_min:
-                            if first is None:
-                                first = m
-                            else:
-                                second = m
-                                break
-                waiting = []
-                for w in group[1]:
-                    if w.run_reference is not ref or w.others_moved:
-                        continue
-                    if first is not None and (second is not None or first is not w):
-                        w.others_moved = True
-                    else:
-                        waiting.append(w)
-                if waiting:
-                    group[1] = waiting
-                    still_pending.append(group)
-            if starting:
-                still_pending.append([snapshot, starting])
-            self._pending_runs = still_pending
+            if len(log) >= _MOTION_LOG_MAX:
+                for w in self._stuck_checked:
+                    if w.raw is not None and not w.others_moved:
+                        self._others_moved(w)
+                self._motion_log_base += len(log)
+                log.clear()
         for m in unsettled:
             fault = m.fault
             if fault is None:
-                if m.others_moved and m.stuck_checked:
+                if m.stuck_checked and (m.others_moved or self._others_moved(m)):
                     fault = m.fault = _STUCK
                     faulted = True
                 else:
@@ -368,6 +354,27 @@ class Supervisor:
             counts = self.plausibility_counts
             counts[key] = counts.get(key, 0) + 1
         self.sample_faults = faulted
+
+    def _others_moved(self, s: SignalMonitor) -> bool:
+        """Whether a logged sample since ``s``'s run began has a signal other than ``s`` that
+        moved ``stuck_motion_min`` raw LSB from the run's snapshot; remembered per run."""
+        log = self._motion_log
+        base = self._motion_log_base
+        ref = s.run_reference
+        motion_min = self._stuck_motion_min
+        for position in range(s.checked_upto - base, len(log)):
+            fields, raws = log[position]
+            for field_index, index, m in fields:
+                if m is not s:
+                    before = ref[index]
+                    if before is not None:
+                        moved = raws[field_index] - before
+                        if moved >= motion_min or -moved >= motion_min:
+                            s.others_moved = True
+                            s.checked_upto = base + position + 1
+                            return True
+        s.checked_upto = base + len(log)
+        return False
 
     # ----------------------------------------------------------------------------------------
     # per cycle

@@ -395,6 +395,7 @@ from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from firmware_py.codec import E2E_SIGNALS, FrameEncoder, load_database  # noqa: E402
+from firmware_py import supervision  # noqa: E402
 from firmware_py.supervision import PlausibilityFault, Supervisor  # noqa: E402
 
 _SENSOR_FRAMES = (STRUT_POS, IMU_ACCEL, IMU_RATE)
@@ -476,12 +477,16 @@ def _send_raws(sup, encoder, msg, raws: dict, k: int) -> set:
     return {m.name for m in monitors if m.fault is PlausibilityFault.STUCK}
 
 
-def test_stuck_motion_early_in_a_long_run_still_counts():
+@pytest.mark.parametrize("log_max", [None, 8])
+def test_stuck_motion_early_in_a_long_run_still_counts(monkeypatch, log_max):
     """The body rates frozen from their first frame on; the accelerations move once by 3 LSB,
     then only wiggle by 1 LSB (changes, no motion) for longer than a pending group holds
     samples, then rest: the rates' runs saw another signal move, so they are stuck once long
     enough, as the model says. (The struts' runs began before any acceleration was received, so
-    for them nothing moved.)"""
+    for them nothing moved.) With a short motion log, the runs are checked each time it is
+    cleared, and the early move must still count."""
+    if log_max is not None:
+        monkeypatch.setattr(supervision, "_MOTION_LOG_MAX", log_max)
     cfg = make_config(stuck_cycles=40, stuck_motion_min=2.0)
     sup = Supervisor(cfg)
     db = load_database()
