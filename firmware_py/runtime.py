@@ -216,7 +216,7 @@ class ControllerCore:
         self._imu_monitors = tuple(sup.signals[n] for n in ACCEL_SIGNALS + RATE_SIGNALS)
         self._essential_frames = tuple(sup.frames[f] for f in (STRUT_POS, IMU_ACCEL, IMU_RATE))
         self._all_frames = tuple(sup.frames.values())
-        self._all_monitors = tuple(sup.signals.values())
+        self._imu_frames = (sup.frames[IMU_ACCEL], sup.frames[IMU_RATE])
         self._strut_valid = [False, False, False, False]
         self._inputs_buffer = SupervisedInputs(t_s=0.0)
         self._fail_safe_currents = (self.fail_safe_current_A,) * 4
@@ -322,11 +322,10 @@ class ControllerCore:
                               and (t_s - validity.last_fault_t)
                               >= validity.debounce_s - DEADLINE_TOLERANCE_S)
             j += 1
-        imu_ok_now = True
-        for m in self._imu_monitors:
-            if m.raw is None or m.fault is not None:
-                imu_ok_now = False
-                break
+        # every IMU signal received and plausible now: per frame, as its signals come together
+        accel_frame, rate_frame = self._imu_frames
+        imu_ok_now = not (accel_frame.last_accepted_t is None or accel_frame.implausible
+                          or rate_frame.last_accepted_t is None or rate_frame.implausible)
         frames_ok_now = True
         for frame in self._essential_frames:
             if frame.last_accepted_t is None or frame.lost:
@@ -611,8 +610,9 @@ class ControllerCore:
         if mode_raw is not None and mode_raw not in _MODE_BY_VALUE:
             flags |= _F_RANGE
         else:
-            for m in self._all_monitors:
-                if m.fault is not None:
+            # a supervised signal implausible now (they all belong to the essential frames)
+            for frame in self._essential_frames:
+                if frame.implausible:
                     flags |= _F_RANGE
                     break
         if self._overrun_times:

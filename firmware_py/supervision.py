@@ -128,6 +128,7 @@ class FrameMonitor:
     loss_events: int = 0
     accepted: int = 0
     rejected: int = 0
+    implausible: bool = False   # a signal of the latest accepted sample has a plausibility fault
 
     @property
     def available(self) -> bool:
@@ -268,6 +269,7 @@ class Supervisor:
                 dt = gap * frame.cycle_s
         raws = self.codecs[frame_id].decode_raw(data)
         self._check_samples(frame_id, self._by_frame[frame_id], raws, dt, timestamp)
+        frame.implausible = self.sample_faults
         return status
 
     def _check_samples(self, frame_id: int, monitors: list[SignalMonitor], raws: tuple,
