@@ -159,7 +159,7 @@ _CANDUMP_LINES = re.compile(
 _CAN_ERR_FLAG = 0x20000000
 _CAN_ERR_BUSERROR = 0x00000080
 _RX_MARKS = (b"", b"R", b"r")
-_READ_CHUNK = 1 << 20
+_READ_CHUNK = 1 << 16
 
 
 def _candump_slow(line: str) -> can.Message | None:
