@@ -34,7 +34,9 @@ means little). Sections of the JSON object:
 - ``replay``: ``firmware_py.replay.replay`` (the function behind ``firmware_py replay``) on a
   generated candump log of plant-in-the-loop sensor traffic (10 minutes, ``--quick`` 1 minute),
   against python-can ``LogReader`` + cantools ``decode_message`` of the same file with no
-  controller; runs alternate, the ratio is the median of the back-to-back pairs.
+  controller; every replay run is bracketed by a baseline run before and after it (the speed
+  of a shared machine drifts within seconds), its ratio is to the two together, and the
+  reported ratio is the median over the runs.
 - ``machine``, ``realtime`` (scheduling policy, priority, affinity, GC mode in effect) and
   ``targets`` (pass/fail of each target).
 
@@ -754,12 +756,13 @@ def bench_replay(config, log_path: Path, out_path: Path, log_duration_s: float,
     replay_fps, baseline_fps, ratios, walls = [], [], [], []
     frames = cycles = 0
     for r in range(max(1, repeats)):
+        n_before, s_before = baseline_decode(log_path, db)
         result = replay(log_path, out_path, config)
+        n_after, s_after = baseline_decode(log_path, db)
         frames = result.frames_total
         cycles = result.cycles
         fps = frames / result.wall_time_s
-        n, seconds = baseline_decode(log_path, db)
-        base = n / seconds
+        base = (n_before + n_after) / (s_before + s_after)
         replay_fps.append(fps)
         baseline_fps.append(base)
         ratios.append(fps / base)
