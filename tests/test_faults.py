@@ -14,7 +14,7 @@ import can
 import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
 
-from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
+from firmware_py.codec import (DAMPER_CMD, SUSP_MODE_REQ,
                                SUSP_STATUS, FrameDecoder, load_database, received_frame_ids)
 from firmware_py.config import load_config
 from firmware_py.types import ControllerState

@@ -5,7 +5,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ, E2EReceiver,
+from firmware_py.codec import (IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ, E2EReceiver,
                                FrameDecoder, FrameEncoder)
 from firmware_py.config import load_config
 from firmware_py.types import ControlMode
