@@ -218,20 +218,12 @@ class ForceAllocator:
         r3[:] = a30, a31, a32, a33
         norm_a = max(1.0 + abs(x1) + abs(y1) * (1.0 + q), 1.0 + abs(x2) + abs(y2) * (1.0 + q),
                      1.0 + abs(x3) + abs(y3) * (1.0 + s), 1.0 + abs(x4) + abs(y4) * (1.0 + s))
-        # largest column sum of |inverse| (cond_1), in the column order 0..3
+        # largest column sum of |inverse| (cond_1); a NaN column compares false and does not count
         norm_inv = 0.0
-        col = abs(a00) + abs(a10) + abs(a20) + abs(a30)
-        if col > norm_inv:
-            norm_inv = col
-        col = abs(a01) + abs(a11) + abs(a21) + abs(a31)
-        if col > norm_inv:
-            norm_inv = col
-        col = abs(a02) + abs(a12) + abs(a22) + abs(a32)
-        if col > norm_inv:
-            norm_inv = col
-        col = abs(a03) + abs(a13) + abs(a23) + abs(a33)
-        if col > norm_inv:
-            norm_inv = col
+        for col in (abs(a00) + abs(a10) + abs(a20) + abs(a30), abs(a01) + abs(a11) + abs(a21) + abs(a31),
+                    abs(a02) + abs(a12) + abs(a22) + abs(a32), abs(a03) + abs(a13) + abs(a23) + abs(a33)):
+            if col > norm_inv:
+                norm_inv = col
         self.condition = norm_a * norm_inv
         return self.condition <= self.condition_max
 
