@@ -367,14 +367,6 @@ def _library_defaults_usable() -> bool:
 _LIBRARY_DEFAULTS = _library_defaults_usable()
 
 
-def _p01_check_explicit(data: bytearray, frame_id: int) -> bool:
-    return e2e_p01_check(data, frame_id, data_id_mode=E2E_P01_DATAID_BOTH)
-
-
-# the check the receiver calls: the library's defaults when they are this project's settings
-_p01_check = e2e_p01_check if _LIBRARY_DEFAULTS else _p01_check_explicit
-
-
 class FrameEncoder:
     """Encodes and E2E-protects the frames of one sender; one alive counter per frame ID."""
 
@@ -384,10 +376,6 @@ class FrameEncoder:
         self.codecs = message_codecs(self.db)
         self._by_name = {c.name: c for c in self.codecs.values()}
         self._counters: dict[int, int] = {}
-        # Per frame ID: the latest values (a tuple) and their protected frame per alive counter.
-        # A status that does not change is then one tuple comparison a cycle, not an encode and
-        # a CRC: equal values (==) give equal raw values, so equal bytes.
-        self._memo: dict[int, tuple[tuple, dict[int, bytes]]] = {}
 
     def encode(self, name: str, signals: Mapping[str, float]) -> tuple[int, bytes]:
         """Returns (frame_id, 8 protected bytes). Signals outside their DBC range raise."""
@@ -399,16 +387,7 @@ class FrameEncoder:
         """Physical values in ``codecs[frame_id].value_names`` order: the protected 8 bytes.
         The hot path of the runtime: no dictionary, one generated function."""
         counter = self._next_counter(frame_id)
-        values = tuple(values)
-        memo = self._memo.get(frame_id)
-        if memo is None or memo[0] != values:
-            memo = self._memo[frame_id] = (values, {})
-        frames = memo[1]
-        data = frames.get(counter)
-        if data is None:
-            data = frames[counter] = self._protect(frame_id,
-                                                   self.codecs[frame_id].encode_values(values, counter))
-        return data
+        return self._protect(frame_id, self.codecs[frame_id].encode_values(values, counter))
 
     def _next_counter(self, frame_id: int) -> int:
         counters = self._counters
@@ -467,7 +446,8 @@ class E2EReceiver:
         if len(buffer) != len(data):
             buffer = self._buffer = bytearray(len(data))
         buffer[:] = data
-        if not _p01_check(buffer, frame_id):
+        if not (e2e_p01_check(buffer, frame_id) if _LIBRARY_DEFAULTS else
+                e2e_p01_check(buffer, frame_id, data_id_mode=E2E_P01_DATAID_BOTH)):
             stats.wrong_crc += 1
             self._note_corrupt(frame_id)
             return E2EStatus.WRONG_CRC

@@ -597,8 +597,8 @@ STAGES = (
     ("allocate", "ForceAllocator.allocate*"),
     ("skyhook_realise", "ControlLaw.step/observe minus the above: demands, realisation, slew"),
     ("encode_generated", "MessageCodec.encode_values (generated from the DBC) for DAMPER_CMD + "
-                         "SUSP_STATUS (not called when the encoder's memo holds the frame)"),
-    ("encode_e2e", "FrameEncoder.encode_values minus the generated encoder: alive counter, memo, "
+                         "SUSP_STATUS"),
+    ("encode_e2e", "FrameEncoder.encode_values minus the generated encoder: alive counter, "
                    "autosar-e2e P01 protect (CRC), copies"),
 )
 

@@ -117,9 +117,8 @@ def test_every_stage_is_timed_and_the_stages_add_up(config):
     for hook in ("on_frame", "cycle", "e2e_check", "decode_raw", "encode_values", "encode_generated",
                  "step", "estimate", "map", "roll_axis", "allocate"):
         assert calls.get(hook, 0) > 0, hook
-    # one decode per accepted sensor frame; two frames sent per cycle, each encoded by the
-    # generated code unless the encoder's memo holds it (same values and counter as before)
-    assert 0 < calls["encode_generated"] <= calls["encode_values"] == 2 * calls["cycle"]
+    # one decode per accepted sensor frame, one generated encode per frame sent (two per cycle)
+    assert calls["encode_generated"] == calls["encode_values"] == 2 * calls["cycle"]
     assert calls["decode_raw"] <= calls["e2e_check"] <= calls["on_frame"]
     shares = sum(s["share_of_mean"] for s in out["stages_us"].values())
     # the on_frame/cycle wrappers sit inside the instrumented total: the stages cover it up to them

@@ -377,8 +377,7 @@ def test_frame_encoder_equals_cantools_plus_autosar_e2e(name, data):
     arguments (data-ID mode BOTH, no counter increment) produce it."""
     db = load_database()
     msg = db.get_message_by_name(name)
-    # two value sets in a drawn order: the encoder's memo (same values, same counter: same
-    # frame) must never hand out the frame of other values
+    # two value sets in a drawn order: each frame is its own values' frame
     value_sets = [_physical_values(msg, data.draw, beyond=False) for _ in range(2)]
     encoder = FrameEncoder(db)
     start = data.draw(st.integers(0, COUNTER_MODULO - 1))
