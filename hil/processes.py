@@ -59,10 +59,7 @@ MODE_REQ = {"sky-cg": "SKYHOOK_CG", "sky-ra": "SKYHOOK_RA"}
 # Generous: under qemu emulation (hil.vcan_vm) importing python-can and the controller takes tens
 # of seconds; on an ordinary host it is about one.
 READY_TIMEOUT_S = 180.0
-# A controller's clean shutdown (fail-safe frame, frame log flushed, summary) takes well under a
-# second on a host but can pass 30 s under emulation on a loaded machine; a SIGKILL then loses
-# its frame log, so it waits as long as for the start.
-SHUTDOWN_S = READY_TIMEOUT_S
+SHUTDOWN_S = 30.0
 # Wall seconds the lockstep plant waits for each DAMPER_CMD: above the controller's set timeout
 # (firmware_py.lockstep.DEFAULT_SET_TIMEOUT_S) with room for an emulated guest.
 LOCKSTEP_TIMEOUT_S = 5.0
