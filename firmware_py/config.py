@@ -24,6 +24,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
+from firmware_py.types import MODE_CLI_NAMES
+
 DEFAULT_CONFIG_RESOURCE = "default_config.toml"
 
 
@@ -92,7 +94,7 @@ class DamperConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    default_mode: str = spec(choices=("safe", "sky-cg", "sky-ra"))
+    default_mode: str = spec(choices=MODE_CLI_NAMES)
     zeta_heave: float = spec(0.0, 5.0)
     zeta_pitch: float = spec(0.0, 5.0)
     zeta_roll: float = spec(0.0, 5.0)

@@ -30,13 +30,22 @@ within the E2E window of any received ID; range: any signal's latest sample impl
 invalid ModeReq while it is the latest one); bus error is held for the recovery debounce after the
 event, overrun for ``runtime.lateness_window_s`` (the window CycleLatenessMax covers).
 
-Mode requests: a valid ModeReq switches the mode at the next cycle. Values 3...15 and a lost
+Mode requests: a valid ModeReq switches the mode at the next cycle. Values 4...15 and a lost
 SUSP_MODE_REQ keep the current mode (a gateway hiccup must not switch the damping); both are
 logged and counted. Before any ModeReq arrives the configured default (or the constructor's
 ``mode``) applies: CAN_MATRIX's "absent" is read as "never received". ActiveMode reports the
-selected mode in every state (State tells whether it runs). Without the control law package
-(firmware_py/control/law.py) or with a law that cannot be built, SKYHOOK modes are unavailable:
-the runtime runs SAFE behaviour, reports ActiveMode SAFE and logs why.
+mode that runs in every state (State tells whether it runs), which differs from the request
+only while the requested mode is unavailable:
+
+- a mode the control law does not provide (its ``supported_modes``; a law without that attribute
+  provides SKYHOOK_CG and SKYHOOK_RA), such as COMFORT_RA before its law is installed: the
+  current mode keeps running and stays in ActiveMode, the state does not change, and the
+  request is logged once and counted per cycle (``mode_unavailable_cycles``, internal fault
+  MODE_UNAVAILABLE). A valid value is not a range fault: FaultRange stays clear. A default mode
+  that is unavailable at start-up has no current mode to keep: SAFE behaviour runs.
+- without the control law package (firmware_py/control/law.py) or with a law that cannot be
+  built, every control mode is unavailable: the runtime runs SAFE behaviour, reports ActiveMode
+  SAFE and logs why.
 """
 from __future__ import annotations
 
@@ -119,7 +128,7 @@ class RuntimeStats:
     plausibility: Counter = field(default_factory=Counter)     # kind -> samples
     plausibility_by_signal: dict = field(default_factory=dict)  # (signal, kind) -> samples
     timeouts: Counter = field(default_factory=Counter)         # ID -> loss events
-    mode_req_invalid: int = 0                                  # frames with ModeReq 3..15
+    mode_req_invalid: int = 0                                  # frames with ModeReq 4..15
     mode_req_lost: int = 0                                     # SUSP_MODE_REQ loss events
     mode_unavailable_cycles: int = 0
     overruns: int = 0                                          # missed deadlines
@@ -148,6 +157,9 @@ def _load_control_law(config):
 
 _AUTO = object()
 
+# What a control law without a ``supported_modes`` attribute provides.
+LAW_MODES_BY_DEFAULT = frozenset((ControlMode.SKYHOOK_CG, ControlMode.SKYHOOK_RA))
+
 
 class ControllerCore:
     """One controller instance. ``control_law`` defaults to the installed ControlLaw (if any)."""
@@ -170,8 +182,12 @@ class ControllerCore:
                         extra={"fields": {"event": "mode_unavailable",
                                           "reason": self.law_unavailable_reason}})
         self._law_observe = getattr(self.control_law, "observe", None)
+        self.available_modes = frozenset({ControlMode.SAFE}) | (
+            frozenset() if self.control_law is None
+            else frozenset(getattr(self.control_law, "supported_modes", LAW_MODES_BY_DEFAULT)))
         self.default_mode = mode if mode is not None else ControlMode.from_cli(config.controller.default_mode)
         self.requested_mode = self.default_mode
+        self.active_mode = ControlMode.SAFE
         self.active_mode = self._runnable(self.requested_mode)
         self.state = ControllerState.INIT
         self.faults = Fault(0)
@@ -421,17 +437,24 @@ class ControllerCore:
         return self._overrun_count
 
     def _runnable(self, mode: ControlMode) -> ControlMode:
-        if mode == ControlMode.SAFE or self.control_law is not None:
+        """The mode that runs for a request: the request when available, else the current mode
+        (SAFE without a control law)."""
+        if mode in self.available_modes:
             return mode
-        return ControlMode.SAFE
+        if self.control_law is None:
+            return ControlMode.SAFE
+        return self.active_mode
 
     def _report_unavailable(self, mode: ControlMode) -> None:
         if self._reported_unavailable_mode != mode:
             self._reported_unavailable_mode = mode
-            log.warning("mode %s unavailable (%s): running SAFE", mode.cli_name,
-                        self.law_unavailable_reason,
+            reason = (self.law_unavailable_reason if self.control_law is None
+                      else "not provided by the installed control law")
+            running = self._runnable(mode)
+            log.warning("mode %s unavailable (%s): running %s", mode.cli_name, reason,
+                        running.cli_name,
                         extra={"fields": {"event": "mode_unavailable", "mode": mode.name,
-                                          "reason": self.law_unavailable_reason}})
+                                          "running": running.name, "reason": reason}})
 
     def _update_mode(self, t_s: float) -> None:
         raw = self.supervisor.mode_request()
@@ -451,6 +474,8 @@ class ControllerCore:
         if active != self.requested_mode:
             self.stats.mode_unavailable_cycles += 1
             self._report_unavailable(self.requested_mode)
+        else:
+            self._reported_unavailable_mode = None
         self.active_mode = active
 
     def _inputs(self, t_s: float, strut_valid: list[bool]) -> SupervisedInputs:

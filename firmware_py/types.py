@@ -20,15 +20,21 @@ class ControlMode(enum.IntEnum):
     SAFE = 0
     SKYHOOK_CG = 1
     SKYHOOK_RA = 2
+    COMFORT_RA = 3
 
     @classmethod
     def from_cli(cls, name: str) -> "ControlMode":
-        return {"safe": cls.SAFE, "sky-cg": cls.SKYHOOK_CG, "sky-ra": cls.SKYHOOK_RA}[name]
+        return _MODE_BY_CLI_NAME[name]
 
     @property
     def cli_name(self) -> str:
-        return {ControlMode.SAFE: "safe", ControlMode.SKYHOOK_CG: "sky-cg",
-                ControlMode.SKYHOOK_RA: "sky-ra"}[self]
+        return _CLI_NAME_BY_MODE[self]
+
+
+_CLI_NAME_BY_MODE = {ControlMode.SAFE: "safe", ControlMode.SKYHOOK_CG: "sky-cg",
+                     ControlMode.SKYHOOK_RA: "sky-ra", ControlMode.COMFORT_RA: "comfort-ra"}
+_MODE_BY_CLI_NAME = {name: mode for mode, name in _CLI_NAME_BY_MODE.items()}
+MODE_CLI_NAMES = tuple(_CLI_NAME_BY_MODE.values())
 
 
 @dataclass(slots=True)

@@ -64,7 +64,7 @@ STRUT_JUMP_MM = 80.0
 # Accelerometer jumps cannot exceed the rate limit within the DBC range (20 000 m/s^3 x 10 ms =
 # 200 m/s^2 > 32.767), so the IMU jump is a gyro jump: 2.5 rad/s in 10 ms = 250 rad/s^2 > 200.
 IMU_JUMP = {"RollRate": 2.5}
-# The ModeReq value sent by mode-invalid: 3..15 are invalid (CAN_MATRIX.md).
+# The ModeReq value sent by mode-invalid: 4..15 are invalid (CAN_MATRIX.md).
 INVALID_MODE_REQ = 7
 UNKNOWN_FLOOD_PERIOD_S = 0.001
 DLC_WRONG = 7

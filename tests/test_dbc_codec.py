@@ -10,7 +10,20 @@ from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
 from firmware_py.codec import (COUNTER_MODULO, E2EReceiver, E2EStatus, FrameDecoder, FrameEncoder,
                                load_database, received_frame_ids, sent_frame_ids)
 
-MATRIX = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "CAN_MATRIX.md"
+import os
+
+
+def _find_matrix() -> Path:
+    """$CAN_MATRIX, else shared/reference/CAN_MATRIX.md beside the checkout or any folder above it
+    (a worktree may sit deeper than the main checkout)."""
+    if os.environ.get("CAN_MATRIX"):
+        return Path(os.environ["CAN_MATRIX"])
+    candidates = [d / "shared" / "reference" / "CAN_MATRIX.md"
+                  for d in Path(__file__).resolve().parents[1].parents]
+    return next((c for c in candidates if c.exists()), candidates[0])
+
+
+MATRIX = _find_matrix()
 
 
 def _number(text: str) -> float:

@@ -310,6 +310,66 @@ def test_mode_request_switches_next_cycle_invalid_and_lost_keep_mode():
     assert core.faults & Fault.MODE_REQ_TIMEOUT
 
 
+def test_comfort_ra_request_without_its_law_keeps_the_running_mode(caplog):
+    law = ScriptedLaw(current_A=2.2)
+    _, core, trig, stream = setup(law, mode=ControlMode.SKYHOOK_CG)
+    run_cycles(trig, stream, 0, 15)
+    stream.mode_req = int(ControlMode.COMFORT_RA)
+    with caplog.at_level("WARNING", logger="firmware_py.runtime"):
+        res = run_cycles(trig, stream, 15, 60)
+    statuses = [status_of(f)[1] for _, f in res]
+    # Answered with the mode that runs: ActiveMode SKYHOOK_CG, no fault bit on the wire (a valid
+    # value is not a range fault), the state unchanged, the law still stepped in SKYHOOK_CG.
+    assert {s["ActiveMode"] for s in statuses} == {ControlMode.SKYHOOK_CG}
+    assert all(s["FaultRange"] == 0 and s["State"] == S.ACTIVE for s in statuses)
+    assert core.requested_mode == ControlMode.COMFORT_RA
+    assert core.active_mode == ControlMode.SKYHOOK_CG
+    assert core.faults & Fault.MODE_UNAVAILABLE
+    assert core.stats.mode_req_invalid == 0
+    # cycles from the one after ModeReq at k = 20 (t = 0.21) up to t = 0.60
+    assert core.stats.mode_unavailable_cycles == 40
+    assert {mode for _, _, mode in law.steps[-30:]} == {ControlMode.SKYHOOK_CG}
+    assert currents(res[-1][1]) == [pytest.approx(2.2)] * 4
+    warnings = [r for r in caplog.records if "unavailable" in r.getMessage()]
+    assert len(warnings) == 1 and "comfort-ra" in warnings[0].getMessage()
+    # Back to an available request: it runs, and the flag clears.
+    stream.mode_req = int(ControlMode.SKYHOOK_RA)
+    run_cycles(trig, stream, 60, 75)
+    assert core.active_mode == ControlMode.SKYHOOK_RA
+    assert not core.faults & Fault.MODE_UNAVAILABLE
+
+
+def test_comfort_ra_runs_once_the_law_provides_it():
+    law = ScriptedLaw()
+    law.supported_modes = (ControlMode.SKYHOOK_CG, ControlMode.SKYHOOK_RA, ControlMode.COMFORT_RA)
+    _, core, trig, stream = setup(law, mode=ControlMode.SKYHOOK_RA)
+    stream.mode_req = int(ControlMode.COMFORT_RA)
+    res = run_cycles(trig, stream, 0, 20)
+    assert status_of(res[-1][1])[1]["ActiveMode"] == ControlMode.COMFORT_RA
+    assert law.steps[-1][2] == ControlMode.COMFORT_RA
+    assert not core.faults & Fault.MODE_UNAVAILABLE
+
+
+def test_unavailable_default_mode_has_no_mode_to_keep_and_runs_safe_behaviour():
+    cfg = make_config()
+    core = ControllerCore(cfg, ControlMode.COMFORT_RA, control_law=ScriptedLaw(current_A=2.5))
+    trig, stream = FrameTrigger(core, PERIOD_S), SensorStream(seed=2)
+    res = run_cycles(trig, stream, 0, 30)
+    _, status = status_of(res[-1][1])
+    assert status["State"] == S.ACTIVE and status["ActiveMode"] == ControlMode.SAFE
+    assert core.faults & Fault.MODE_UNAVAILABLE
+    assert currents(res[-1][1]) == [pytest.approx(cfg.damper.fail_safe_current_A)] * 4
+
+
+def test_mode_cli_names_round_trip_and_configure_the_default():
+    from firmware_py.config import load_config
+    for mode in ControlMode:
+        assert ControlMode.from_cli(mode.cli_name) is mode
+    assert ControlMode.COMFORT_RA.cli_name == "comfort-ra"
+    cfg = load_config(overrides={"controller": {"default_mode": "comfort-ra"}})
+    assert ControlMode.from_cli(cfg.controller.default_mode) is ControlMode.COMFORT_RA
+
+
 def test_mode_safe_requested_runs_fail_safe_in_state_active():
     law = ScriptedLaw(current_A=2.5)
     cfg, core, trig, stream = setup(law)
