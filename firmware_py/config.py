@@ -19,28 +19,15 @@ import json
 import math
 import tomllib
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
+from firmware_py.schema import ConfigError, spec  # noqa: F401  (re-exported: config's API)
 from firmware_py.types import MODE_CLI_NAMES
 
 DEFAULT_CONFIG_RESOURCE = "default_config.toml"
-
-
-class ConfigError(ValueError):
-    """A configuration value is missing, of the wrong type or out of its allowed range."""
-
-    def __init__(self, key: str, value: Any, allowed: str):
-        self.key, self.value, self.allowed = key, value, allowed
-        super().__init__(f"configuration error: {key} = {value!r}: {allowed}")
-
-
-def spec(lo: float | None = None, hi: float | None = None, *, choices: tuple | None = None,
-         length: int | None = None, doc: str = "") -> Any:
-    """A required field with limits (no default: the shipped TOML is the single place of defaults)."""
-    return field(metadata={"lo": lo, "hi": hi, "choices": choices, "length": length, "doc": doc})
 
 
 # --------------------------------------------------------------------------------------------

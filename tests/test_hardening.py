@@ -380,3 +380,96 @@ def test_generated_codec_source_comes_from_the_dbc_only():
             except Exception:  # noqa: BLE001 - only the source matters here
                 pass
         assert mc.source == before
+
+
+# ------------------------------------------------------------------------------------------------
+# import structure
+# ------------------------------------------------------------------------------------------------
+# Lazy (function-level) imports that close a cycle on purpose, each with its reason.
+KNOWN_LAZY_CYCLES = [
+    # geometry validates an axle with the linkage solver, which takes geometry's dataclasses
+    {"firmware_py.kinematics.geometry", "firmware_py.kinematics.linkage"},
+]
+
+
+def _product_import_graph() -> dict[str, set[str]]:
+    """Module -> the product modules it imports anywhere in its body (lazy imports included)."""
+    modules = {}
+    for path in PRODUCT.rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        modules[".".join(parts)] = path
+
+    def resolve(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text("utf-8"))):
+            if isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    kept = package.split(".")[:len(package.split(".")) - node.level + 1]
+                    base = ".".join(kept + ([node.module] if node.module else []))
+                for a in node.names:
+                    targets.add(f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base)
+        graph[name] = {r for t in targets if (r := resolve(t)) is not None and r != name}
+    return graph
+
+
+def _import_cycles(graph: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected components with more than one module (Tarjan, iterative)."""
+    index, low, on_stack, stack, cycles = {}, {}, set(), [], []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is None:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[node])
+                if low[node] == index[node]:
+                    component = set()
+                    while True:
+                        member = stack.pop()
+                        on_stack.discard(member)
+                        component.add(member)
+                        if member == node:
+                            break
+                    if len(component) > 1:
+                        cycles.append(component)
+            elif child not in index:
+                index[child] = low[child] = len(index)
+                stack.append(child)
+                on_stack.add(child)
+                work.append((child, iter(sorted(graph[child]))))
+            elif child in on_stack:
+                low[node] = min(low[node], index[child])
+    return cycles
+
+
+def test_import_cycle_finder_finds_a_cycle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert _import_cycles(graph) == [{"a", "b", "c"}]
+
+
+def test_no_import_cycles_in_the_product():
+    """config and kinematics share the schema vocabulary (ConfigError, spec) through a leaf
+    module instead of importing each other."""
+    graph = _product_import_graph()
+    assert graph["firmware_py.schema"] == set()
+    assert "firmware_py.config" not in graph["firmware_py.kinematics.geometry"]
+    assert sorted(map(sorted, _import_cycles(graph))) == sorted(map(sorted, KNOWN_LAZY_CYCLES))

@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import dataclass
 
-from firmware_py.config import ConfigError, spec
+from firmware_py.schema import ConfigError, spec
 
 Point = tuple[float, float, float]
 
