@@ -91,6 +91,11 @@ DEVICE_GONE_ERRNOS = frozenset({errno.ENODEV, errno.ENXIO, errno.EBADF})
 BUS_REOPEN_INTERVAL_S = 1.0
 
 
+# What a stop request puts into the receive queue, in place of (stamp, message): it ends the
+# loop's queue wait at once (see StopRequest).
+STOP = object()
+
+
 def device_gone(exc: BaseException) -> bool:
     """Whether a bus error says the device itself is gone (ENODEV/ENXIO/EBADF)."""
     code = getattr(exc, "error_code", None)
@@ -121,6 +126,51 @@ def setup_logging(verbose: int) -> None:
     root.handlers[:] = [handler]
     root.setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose >= 0 else logging.WARNING)
     root.propagate = False
+
+
+# ------------------------------------------------------------------------------------------------
+# stopping
+# ------------------------------------------------------------------------------------------------
+class StopRequest:
+    """That and why the run should end; wakes the loop out of its receive-queue wait.
+
+    A flag alone is not enough. CPython 3.11's ``SimpleQueue.get(timeout=...)``, interrupted by
+    a signal whose handler returns after the wait's deadline (a slow handler, or only the GIL
+    held by another thread meanwhile), restarts the wait with a negative timeout, i.e. forever;
+    on a silent bus nothing ever wakes it. So the request also puts ``(None, STOP)`` into every
+    queue it wakes (``SimpleQueue.put`` is reentrant, safe inside a signal handler): the
+    restarted wait returns it at once.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.requested = False
+        self.reason = ""
+        self._queues: list[queue.SimpleQueue] = []
+
+    def wake(self, q: queue.SimpleQueue) -> None:
+        """Puts the sentinel into ``q`` on every request (also one already made)."""
+        self._queues.append(q)
+        if self.requested:
+            q.put((None, STOP))
+
+    def request(self, reason: str) -> None:
+        if not self.requested:
+            self.reason = reason
+        self.requested = True
+        for q in self._queues:
+            q.put((None, STOP))
+
+    def on_signal(self, signum, _frame) -> None:
+        self.request(signal.Signals(signum).name)
+
+    def install(self) -> dict:
+        """SIGINT/SIGTERM handlers (before any thread starts); returns the previous ones."""
+        previous = {}
+        for signum in self.SIGNALS:
+            previous[signum] = signal.signal(signum, self.on_signal)
+        return previous
 
 
 # ------------------------------------------------------------------------------------------------
@@ -284,8 +334,7 @@ class Runner:
         self.args = args
         self.config = config
         self.bus_factory = bus_factory
-        self.stop_requested = False
-        self.stop_reason = ""
+        self.stop = StopRequest()
         self.sent_ok = {}
         self.send_failures = 0
         self._send_failing = False
@@ -309,9 +358,17 @@ class Runner:
         self.bus_reopens = 0
         self.bus_reopen_failures = 0
 
+    @property
+    def stop_requested(self) -> bool:
+        return self.stop.requested
+
+    @property
+    def stop_reason(self) -> str:
+        return self.stop.reason
+
     def request_stop(self, signum, _frame) -> None:
-        self.stop_requested = True
-        self.stop_reason = signal.Signals(signum).name
+        """As a SIGINT/SIGTERM would (usable from any thread)."""
+        self.stop.on_signal(signum, _frame)
 
     def send(self, frames, now_wall: float) -> None:
         for frame_id, data in frames:
@@ -416,6 +473,8 @@ class Runner:
                     extra={"fields": {"event": "bus_reopened", "gone_s": gone_s}})
 
     def handle_received(self, stamp, msg) -> list:
+        if msg is STOP:
+            return []
         if stamp is None:  # the Notifier's reader failed: the bus is unusable
             self.core.report_bus_error(self._now_core(), f"receive failed: {msg}")
             self._note_device_gone(msg)
@@ -434,9 +493,17 @@ class Runner:
         mode = ControlMode.from_cli(args.mode) if args.mode else None
         self.core = ControllerCore(config, mode)
         self.spec = spec = resolve_bus_spec(config, args.interface, args.channel)
+        stamp = (lambda msg: time.monotonic()) if args.trigger == "clock" else (lambda msg: msg.timestamp)
+        # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
+        self.receiver = receiver = ReceiveQueue(stamp, backoff_max_s=min(
+            RECEIVE_BACKOFF_MAX_S, config.supervision.recovery_debounce_s / 2))
+        # Before any thread starts: a signal from now on ends the loop whatever the bus does,
+        # and every thread inherits the scheduling and the CPUs.
+        self.stop.wake(receiver.queue)
+        self.stop.install()
+        apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
         self.bus = self.bus_factory(spec)
         scenario_bus = None
-        receiver = None
         scenario = None
         drops_before = read_drop_counters(spec.interface, spec.channel)
         try:
@@ -455,15 +522,8 @@ class Runner:
                 scenario_bus = self.bus_factory(spec)
                 scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
                                         period_s=config.runtime.period_s)
-            stamp = (lambda msg: time.monotonic()) if args.trigger == "clock" else (lambda msg: msg.timestamp)
-            # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
-            self.receiver = receiver = ReceiveQueue(stamp, backoff_max_s=min(
-                RECEIVE_BACKOFF_MAX_S, config.supervision.recovery_debounce_s / 2))
             self._listeners = [receiver] + ([self.frame_log] if self.frame_log else [])
             self.can_notifier = can.Notifier(self.bus, self._listeners, timeout=0.05)
-            for signum in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(signum, self.request_stop)
-            apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
             # after apply_realtime(): the report shows the scheduling actually obtained
             report = startup.startup_report(
                 config, {"interface": spec.interface, "channel": spec.channel,
@@ -487,8 +547,11 @@ class Runner:
             else:
                 self._run_frame(receiver, t_start_wall)
             t_end = self._now_core()
-            final = self.core.safe_frames(t_end, cause=f"shutdown ({self.stop_reason or 'duration'})")
+            reason = self.stop_reason or "duration"
+            final = self.core.safe_frames(t_end, cause=f"shutdown ({reason})")
             self.send(final, time.time())
+            log.info("fail-safe command sent (%s)", reason,
+                     extra={"fields": {"event": "fail_safe_sent", "reason": reason}})
             duration = time.time() - t_start_wall
         finally:
             if self.notifier is not None:
