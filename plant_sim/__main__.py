@@ -1,4 +1,4 @@
-"""``python -m plant_sim tracks | modes | calibrate | run``."""
+"""``python -m plant_sim tracks | modes | calibrate | run | damper-dyno``."""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +6,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 from firmware_py.codec import DAMPER_CMD
 from firmware_py.config import ConfigError, load_config
@@ -45,6 +46,14 @@ def _cmd_modes(args) -> int:
 def _cmd_calibrate(args) -> int:
     from plant_sim.calibrate import calibrate  # noqa: PLC0415
     print(json.dumps(calibrate(load_config(args.config)), indent=2))
+    return 0
+
+
+def _cmd_damper_dyno(args) -> int:
+    from plant_sim.damper import load_plant_damper  # noqa: PLC0415
+    from plant_sim.dyno import run_dyno  # noqa: PLC0415
+    written = run_dyno(load_plant_damper(args.damper), args.out)
+    print(f"wrote {written['csv']} ({written['strokes']} strokes, {written['rows']} rows) and {written['plot']}")
     return 0
 
 
@@ -210,12 +219,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds to wait for each DAMPER_CMD (longer than the controller's "
                         "set timeout, firmware_py.lockstep.DEFAULT_SET_TIMEOUT_S)")
     p.add_argument("--metrics-out", help="write the recorder as .npz")
+    p = sub.add_parser("damper-dyno", help="measure the plant's damper like a test bench: CSV + plot")
+    p.add_argument("--out", required=True, type=Path, help="directory for damper_dyno.csv and .png")
+    p.add_argument("--damper", default=None, help="plant damper TOML (default: plant_sim/data/damper.toml)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    handlers = {"tracks": _cmd_tracks, "modes": _cmd_modes, "calibrate": _cmd_calibrate, "run": _cmd_run}
+    handlers = {"tracks": _cmd_tracks, "modes": _cmd_modes, "calibrate": _cmd_calibrate, "run": _cmd_run,
+                "damper-dyno": _cmd_damper_dyno}
     try:
         return handlers[args.verb](args)
     except (ConfigError, ValueError) as exc:

@@ -25,11 +25,12 @@ equations and only the dampers (and tire damping) remove it. dM/dw_i is exact: f
 derivatives of the roll-centre construction and of the RA inertias, seeded with the tabulated
 splines' own slopes dTC/dw and dIC/dw (so it is the derivative of the very M the energy uses).
 
-Dampers: force along the strut opposing the strut velocity, semi-active (coefficient from the
-delivered current, the shared DamperCharacteristic table), linear, or the degressive passive
-damper. Actuator: current_delivered'' = wn^2 (I_cmd - I) - 2 wn I'  (zeta = 1).
+Dampers: force along the strut opposing the strut velocity: the plant's own semi-active valve
+damper (``plant_sim.damper``: non-linear valve per flow direction, series compliance, friction;
+its valve force is a state), linear, or the degressive passive damper. Valve current (the pilot
+stage after the dead time): current_delivered'' = wn^2 (I_cmd - I) - 2 wn I'  (zeta = 1).
 
-State x (22): q (7), qdot (7), delivered current (4), its rate (4).
+State x (26): q (7), qdot (7), delivered valve current (4), its rate (4), valve force (4, N).
 
 Speed (about 3 us per RK4 step): the integration loop and the evaluation are compiled without
 numba's reference-counting runtime (``_nrt=False``: no allocation, no atomic refcount per array
@@ -46,6 +47,8 @@ import math
 
 import numpy as np
 
+from plant_sim.damper import friction_force, valve_force_rate
+
 try:
     from numba import njit
 except ImportError:  # the same code runs (slowly) as plain Python without numba
@@ -54,7 +57,9 @@ except ImportError:  # the same code runs (slowly) as plain Python without numba
             return args[0]
         return lambda f: f
 
-N_STATE = 22
+N_STATE = 26
+# Valve force of the semi-active damper per corner (the Maxwell element, plant_sim.damper).
+X_VALVE_FORCE = 22
 N_Q = 7
 
 # Scalar parameter vector layout (filled by vehicle.py).
@@ -103,7 +108,7 @@ D_TIRE, D_DEFL, D_TRAVEL, D_DVEL, D_DFORCE, D_STOP = 0, 4, 8, 12, 16, 20
 D_OUT, D_OY, D_OZ, D_IXX, D_IYY, D_OX, D_RC = 24, 25, 26, 27, 28, 29, 30
 N_DIAG = 31
 # xdot, diagnostics and the IMU's specific force at the end of an integration call.
-N_FINAL = 22 + N_DIAG + 3
+N_FINAL = N_STATE + N_DIAG + 3
 # Scratch of one evaluation, so the integration loop allocates nothing and passes no views:
 # per corner (cw[i, :]) the travel, the tabulated values at it (strut deflection, motion ratio,
 # tire contact TC x y z and instant centre IC y z with their travel slopes; y signed by side),
@@ -423,29 +428,9 @@ def _road(t, road, P, out):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _damper_coefficient(current, damper_table):
-    """Wheel damping coefficient at a delivered current: linear in the table (damper_table[0]
-    currents ascending, damper_table[1] coefficients), held at its ends."""
-    n = damper_table.shape[1]
-    if current <= damper_table[0, 0]:
-        return damper_table[1, 0]
-    if current >= damper_table[0, n - 1]:
-        return damper_table[1, n - 1]
-    k = 0
-    while damper_table[0, k + 1] <= current:
-        k += 1
-    c0, c1 = damper_table[1, k], damper_table[1, k + 1]
-    i0, i1 = damper_table[0, k], damper_table[0, k + 1]
-    return c0 + (c1 - c0) * (current - i0) / (i1 - i0)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def damper_strut_force(mode, v, current, P, damper_table):
-    """Damper force along the strut (N), positive resisting compression, for strut velocity v
-    (compression +)."""
-    if mode == DAMPER_SEMI:
-        mr0 = P[P_MR0]
-        return _damper_coefficient(current, damper_table) / (mr0 * mr0) * v
+def damper_strut_force(mode, v, P):
+    """Force of a passive (memoryless) damper along the strut (N), positive resisting
+    compression, for strut velocity v (compression +)."""
     if mode == DAMPER_LINEAR:
         return P[P_C_LIN] * v
     if mode == DAMPER_DEGRESSIVE:
@@ -462,7 +447,7 @@ def damper_strut_force(mode, v, current, P, damper_table):
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _evaluate(x, xdot, P, kin, damper_table, road_now, i_cmd, diag, cw, bw):
+def _evaluate(x, xdot, P, kin, damper, road_now, i_cmd, diag, cw, bw):
     """xdot = f(t, x) for the road road_now (heights, vertical speeds: a row of ``_road``) under
     the wheels at t; ``diag`` receives per-corner forces and RA quantities of this state; cw
     (4, N_CORNER) and bw (N_BODY) are scratch."""
@@ -493,7 +478,12 @@ def _evaluate(x, xdot, P, kin, damper_table, road_now, i_cmd, diag, cw, bw):
             e = wr - wi
             stop = P[P_KSTOP] * e * (1.0 + P[P_PSTOP] * e)
         vs = mr * wdot
-        fd = damper_strut_force(mode, vs, x[14 + i], P, damper_table)
+        if mode == DAMPER_SEMI:
+            fd = x[X_VALVE_FORCE + i] + friction_force(vs, damper)
+            xdot[X_VALVE_FORCE + i] = valve_force_rate(x[X_VALVE_FORCE + i], vs, x[14 + i], damper)
+        else:
+            fd = damper_strut_force(mode, vs, P)
+            xdot[X_VALVE_FORCE + i] = 0.0
         gi += stop - fd * mr
         cw[i, C_G] = gi
         diag[D_DEFL + i] = s
@@ -571,14 +561,14 @@ def _evaluate(x, xdot, P, kin, damper_table, road_now, i_cmd, diag, cw, bw):
 
 
 @njit(cache=True, error_model="numpy")
-def derivative(t, x, xdot, P, kin, damper_table, road, i_cmd, diag):
+def derivative(t, x, xdot, P, kin, damper, road, i_cmd, diag):
     """xdot = f(t, x); ``diag`` receives per-corner forces and RA quantities of this state."""
     # The integrator's scratch layout, so this shares its compiled evaluation.
     work = np.zeros((N_WORK_ROWS, WORK_WIDTH))
     road_at = work[W_ROAD:W_ROAD + 3]
     cw, bw = work[W_CORNER:W_CORNER + 4], work[W_BODY]
     _road(t, road, P, road_at[0])
-    _evaluate(x, xdot, P, kin, damper_table, road_at[0], i_cmd, diag, cw, bw)
+    _evaluate(x, xdot, P, kin, damper, road_at[0], i_cmd, diag, cw, bw)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -653,7 +643,7 @@ def specific_force_at(P, block, x, xd, diag, out, k):
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def integrate(x, t0, n_steps, h, P, kin, damper_table, road, cmd_times, cmd_values, cmd_index,
+def integrate(x, t0, n_steps, h, P, kin, damper, road, cmd_times, cmd_values, cmd_index,
               rec, rec_row, rec_every, step_index, final, work):
     """n_steps of classical RK4 from t0 (state x updated in place). Commanded currents switch at
     the first step boundary at or after each cmd_times[k]. A row is recorded at the end of every
@@ -693,7 +683,7 @@ def integrate(x, t0, n_steps, h, P, kin, damper_table, road, cmd_times, cmd_valu
                 for j in range(N_STATE):
                     xs[j] = x[j] + c * ks[stage - 1, j]
             which = 0 if stage == 0 else (2 if stage == 3 else 1)
-            _evaluate(xs, ks[stage], P, kin, damper_table, road_at[which], i_cmd, diag, cw, bw)
+            _evaluate(xs, ks[stage], P, kin, damper, road_at[which], i_cmd, diag, cw, bw)
             # Recording at the end of a step and stage 1 of the next are the same evaluation.
             if (stage == 0 and n > 0 and rec_every > 0 and (step_index + n) % rec_every == 0
                     and rec_row < rec.shape[0]):

@@ -16,10 +16,10 @@ import numpy as np
 
 from firmware_py.codec import DAMPER_CMD, E2EReceiver, FrameDecoder, FrameEncoder
 from firmware_py.config import Config
-from firmware_py.damper import DamperCharacteristic
 from firmware_py.types import ControlMode
 
 from plant_sim import dynamics as dyn
+from plant_sim.damper import PlantDamper, load_plant_damper
 from plant_sim.kintables import Q_S, build_tables, evaluate, pack_for_kernel
 from plant_sim.tracks import Track
 
@@ -164,14 +164,18 @@ class PlantRecorder:
 
 
 class VehiclePlant:
-    """Full vehicle on a track. ``damper``: "semi-active" (currents from the controller through
-    the actuator), "passive" (the degressive real damper), "passive-ride" / "passive-handling"
-    (linear, zeta 0.3 / 0.7 of the heave critical damping at the wheel) or "none" (undamped,
-    for modal checks)."""
+    """Full vehicle on a track. ``damper``: "semi-active" (the plant's own valve damper,
+    ``plant_sim.damper``, currents from the controller through its drivers and valves),
+    "passive" (the degressive real damper), "passive-ride" / "passive-handling" (linear, zeta
+    0.3 / 0.7 of the heave critical damping at the wheel) or "none" (undamped, for modal checks).
+    ``plant_damper``: the semi-active damper as built (default: ``plant_sim/data/damper.toml``);
+    ``fixed_current_A``: its drivers hold this current from the start, whatever the bus says
+    (a constant setting, the "best fixed" baseline)."""
 
     def __init__(self, config: Config, track: Track, speed_kmh: float | None = None, seed: int = 0,
                  damper: str = "semi-active", record_hz: float = 500.0, mode_request: ControlMode = ControlMode.SKYHOOK_RA,
-                 command_timeout: bool = True, record_energy: bool = False):
+                 command_timeout: bool = True, record_energy: bool = False,
+                 plant_damper: PlantDamper | None = None, fixed_current_A: float | None = None):
         if damper not in DAMPER_MODELS:
             raise ValueError(f"damper must be one of {DAMPER_MODELS}, not {damper!r}")
         if config.geometry is None:
@@ -201,8 +205,9 @@ class VehiclePlant:
         spring_preload = tuple(f / (ks * mr) for f, ks, mr in zip(spring_load, k_strut, mr_design))
         tire_static = tuple(f + m * g for f, m in zip(spring_load, wheel_mass))
         self.static_tire_load = np.array([tire_static[0], tire_static[0], tire_static[1], tire_static[1]])
-        self.characteristic = DamperCharacteristic.from_config(d)
-        mr0 = self.characteristic.motion_ratio_nominal
+        self.plant_damper = load_plant_damper() if plant_damper is None else plant_damper
+        pdamp = self.plant_damper
+        mr0 = d.motion_ratio
         kt = s.tire_stiffness_N_per_m
         k_eff = k_wheel[0] * kt / (k_wheel[0] + kt)
         corner_mass = spring_load[0] / g
@@ -227,7 +232,7 @@ class VehiclePlant:
         P[dyn.P_REAR_DELAY_X] = wheelbase
         P[dyn.P_DAMPER_MODE] = mode
         P[dyn.P_C_LIN] = zeta * self.critical_damping_wheel / (mr0 * mr0)
-        P[dyn.P_WN] = actuator_natural_frequency_rad_s(d.actuator_bandwidth_hz)
+        P[dyn.P_WN] = pdamp.valve_natural_frequency_rad_s
         P[dyn.P_MR0] = mr0
         pd = self.passive_damper
         P[dyn.P_CB_LO], P[dyn.P_CB_HI] = pd.bump_low_Ns_per_m, pd.bump_high_Ns_per_m
@@ -243,18 +248,26 @@ class VehiclePlant:
             P[dyn.P_KIN_LO + axle], P[dyn.P_KIN_HI + axle] = lo, hi
             P[dyn.P_KIN_INV_STEP + axle], P[dyn.P_KIN_N_INT + axle] = inv_step, n_int
         self.params = P
-        self._damper_table = np.array([self.characteristic.current_A, self.characteristic.coefficient_wheel_Ns_per_m],
-                                      float)
+        self._damper_params = pdamp.params()
         self._road = np.ascontiguousarray(np.stack([track._z, track._dz]))
-        self._current_min_A = float(self.characteristic.current_min_A)
-        self._current_max_A = float(self.characteristic.current_max_A)
+        self._current_min_A = float(pdamp.current_min_A)
+        self._current_max_A = float(pdamp.current_max_A)
+        start_A = float(pdamp.deenergised_current_A)
+        if fixed_current_A is not None:
+            if not self._current_min_A <= fixed_current_A <= self._current_max_A:
+                raise ValueError(f"fixed current {fixed_current_A} A is outside the drivers' range "
+                                 f"[{self._current_min_A}, {self._current_max_A}] A")
+            start_A = float(fixed_current_A)
+            self.command_timeout = False
+        self.fixed_current_A = fixed_current_A
         self.state = np.zeros(dyn.N_STATE)
-        self.state[14:18] = d.deenergised_current_A
+        self.state[14:18] = start_A
         self.steps = 0
-        self._current_command = np.full(4, d.deenergised_current_A)
-        self._current_command_values = (float(d.deenergised_current_A),) * 4
-        self._deenergised = (float(d.deenergised_current_A),) * 4
-        self._hold_s = float(d.command_hold_s)
+        self._current_command = np.full(4, start_A)
+        self._current_command_values = (start_A,) * 4
+        self._deenergised = (float(pdamp.deenergised_current_A),) * 4
+        self._hold_s = float(pdamp.command_hold_s)
+        self._dead_time_s = float(pdamp.dead_time_s)
         self._pending: list[tuple[float, tuple[float, float, float, float]]] = []
         self._last_command_s: float | None = None
         self.recorder = PlantRecorder(max(1, int(round(pc.step_hz / record_hz))) if record_hz > 0 else 0, pc.step_hz,
@@ -285,12 +298,15 @@ class VehiclePlant:
 
     def _kernel_args(self):
         """(P, kin, damper_table, road): the arrays every kernel entry point takes."""
-        return self.params, self._kin, self._damper_table, self._road
+        return self.params, self._kin, self._damper_params, self._road
 
     def apply_currents(self, currents_A, t_s: float) -> None:
         """Commanded currents (A, fl fr rl rr) reaching the damper drivers at t_s; they act from
-        the first integration step at or after t_s, through the actuator dynamics. Without a new
-        command for ``damper.command_hold_s`` the drivers de-energise."""
+        the first integration step at or after t_s plus the valve's dead time, through the valve
+        dynamics. Without a new command for the drivers' ``command_hold_s`` they de-energise.
+        Ignored when the drivers hold a fixed current."""
+        if self.fixed_current_A is not None:
+            return
         lo, hi = self._current_min_A, self._current_max_A
         a, b, c, d = cmd = tuple(map(float, currents_A))
         if not (lo <= a <= hi and lo <= b <= hi and lo <= c <= hi and lo <= d <= hi):
@@ -304,9 +320,12 @@ class VehiclePlant:
             pending.append(item)
 
     def _command_schedule(self, t_end: float) -> tuple[np.ndarray, np.ndarray, list]:
-        """Command switching times within [now, t_end] including the driver's hold timeout, the
-        currents from each (array) and the same currents as tuples."""
+        """Command switching times at the valves within [now, t_end] including the driver's hold
+        timeout, the currents from each (array) and the same currents as tuples. The drivers
+        decide on arrival times; what they decide reaches the valves a dead time later."""
         hold, off, timeout = self._hold_s, self._deenergised, self.command_timeout
+        dead = self._dead_time_s
+        t_end -= dead
         times, values = [-math.inf], [self._current_command_values]
         pending = self._pending
         n_due = 0
@@ -316,14 +335,14 @@ class VehiclePlant:
                 break
             n_due += 1
             if timeout and last is not None and t_cmd > last + hold:
-                times.append(last + hold)
+                times.append(last + hold + dead)
                 values.append(off)
                 self._note_driver_timeout(last)
-            times.append(t_cmd)
+            times.append(t_cmd + dead)
             values.append(cmd)
             last = t_cmd
         if timeout and last is not None and last + hold <= t_end:
-            times.append(last + hold)
+            times.append(last + hold + dead)
             values.append(off)
             self._note_driver_timeout(last)
             last = None   # de-energised: nothing more to time out until the next command
@@ -348,7 +367,7 @@ class VehiclePlant:
         every = rec.every
         buffer = rec.reserve(n // every + 1 if every else 0)
         rows, index = dyn.integrate(self.state, self.steps * step, n, step, self.params, self._kin,
-                                    self._damper_table, self._road, times, values, 0, buffer, rec.rows, every,
+                                    self._damper_params, self._road, times, values, 0, buffer, rec.rows, every,
                                     self.steps, self._final, self._work)
         rec.rows = rows
         self._current_command = values[index]
