@@ -13,12 +13,13 @@ VERBS = {
     "replay": ("firmware_py.replay", "replay a recorded CAN log through the controller"),
     "monitor": ("firmware_py.monitor", "live terminal view of the controller on a bus"),
     "service": ("firmware_py.service", "print or install the systemd unit"),
+    "calibrate-damper": ("firmware_py.damper_calibration", "fit the damper map to a damper dyno CSV"),
 }
 
 
 def usage() -> str:
     lines = ["usage: python -m firmware_py VERB [options]", "", "verbs:"]
-    lines += [f"  {verb:<8} {text}" for verb, (_, text) in VERBS.items()]
+    lines += [f"  {verb:<16} {text}" for verb, (_, text) in VERBS.items()]
     return "\n".join(lines)
 
 
