@@ -17,10 +17,17 @@ No frame is lost across a rotation: python-can checks the size before writing ea
 writes that frame to the new file. Writing is serialised by a lock, so a receive thread and the
 control loop may log to the same Listener. python-can's readers read every rotated file
 (``can.LogReader`` handles ``.gz``).
+
+``BackgroundLog`` puts any of these writers on a thread of its own behind a bounded queue: the
+receive thread and the control loop only enqueue (never wait for the disk), a full queue drops
+the frame (counted), a failing write (a full disk: ENOSPC) is counted and logged, never raised,
+and ``stop()`` flushes and stops the writer exactly once.
 """
 from __future__ import annotations
 
+import errno
 import gzip
+import logging
 import os
 import queue
 import re
@@ -30,6 +37,10 @@ from pathlib import Path
 from typing import Any
 
 import can
+
+from firmware_py.scheduler import set_thread_scheduling
+
+log = logging.getLogger("firmware_py.canlog")
 
 SEQUENCE_DIGITS = 6
 # The gzip level trades CPU for size; 6 is zlib's default and compresses candump text ~5:1.
@@ -155,6 +166,7 @@ class RotatingCanLog(can.SizedRotatingLogger):
         self._jobs.put(path)
 
     def _compress_loop(self) -> None:
+        set_thread_scheduling(0)   # zlib must never compete with the control loop
         while True:
             job = self._jobs.get()
             try:
@@ -230,3 +242,102 @@ def open_can_log(path: str | os.PathLike, logging_config: Any, **writer_kwargs: 
                               logging_config.compress_rotated, **writer_kwargs)
     RotationNames(path).preserve_existing(logging_config.rotate_count)
     return LockedLogger(can.Logger(path, **writer_kwargs))
+
+
+# Frames a BackgroundLog holds for its writer: at the controller's ~500 frames/s, about 30 s of
+# a stalled disk (an fsync storm, a slow SD card) before frames are dropped; ~300 bytes each.
+LOG_QUEUE_FRAMES = 16384
+# How long stop() waits for the writer to write what is queued: a stuck disk must not keep the
+# process from ending (systemd's TimeoutStopSec is 5 s).
+LOG_STOP_TIMEOUT_S = 3.0
+_STOP_WRITER = object()
+
+
+class BackgroundLog(can.Listener):
+    """A frame log written on its own thread (normal scheduling), fed through a bounded queue.
+
+    ``on_message_received`` never blocks: a full queue drops the frame (``dropped``). A writer
+    that raises OSError (ENOSPC, EIO) costs that frame (``write_failures``, ``last_error``); the
+    first failure of a run of them and the recovery are logged, the thread carries on. ``stop()``
+    (idempotent) writes what is queued, then stops the writer once: the file is complete
+    (BLF's footer, ASC's end marker) when it returns, unless the disk is stuck beyond
+    ``stop_timeout_s`` (then ``stop()`` returns False and the thread is left behind).
+    """
+
+    def __init__(self, writer: can.Listener, *, name: str = "frame log",
+                 max_queued: int = LOG_QUEUE_FRAMES, stop_timeout_s: float = LOG_STOP_TIMEOUT_S):
+        self.writer = writer
+        self.name = name
+        self.stop_timeout_s = stop_timeout_s
+        self._queue: queue.Queue = queue.Queue(maxsize=max_queued)
+        self.written = 0
+        self.dropped = 0
+        self.write_failures = 0
+        self.last_error: str | None = None
+        self._failing = False
+        self._stopped = False
+        self._thread = threading.Thread(target=self._write_loop, name=f"canlog-{name.split()[0]}",
+                                        daemon=True)
+        self._thread.start()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self._stopped:
+            return
+        try:
+            self._queue.put_nowait(msg)
+        except queue.Full:
+            self.dropped += 1
+
+    def _write_loop(self) -> None:
+        set_thread_scheduling(0)   # the disk may wait; the control loop must not wait for it
+        get, writer = self._queue.get, self.writer
+        while True:
+            msg = get()
+            if msg is _STOP_WRITER:
+                break
+            try:
+                writer.on_message_received(msg)
+            except OSError as exc:
+                self._failed(exc)
+            else:
+                self.written += 1
+                if self._failing:
+                    self._failing = False
+                    log.warning("%s written again (%d write failure(s) so far)", self.name,
+                                self.write_failures,
+                                extra={"fields": {"event": "log_write_recovered",
+                                                  "failures": self.write_failures}})
+        try:
+            writer.stop()
+        except OSError as exc:
+            self._failed(exc)
+
+    def _failed(self, exc: OSError) -> None:
+        self.write_failures += 1
+        self.last_error = f"{errno.errorcode.get(exc.errno, exc.errno)}: {exc.strerror or exc}"
+        if not self._failing:
+            self._failing = True
+            log.error("%s write failed: %s (frames are dropped from the log; the controller "
+                      "carries on)", self.name, exc,
+                      extra={"fields": {"event": "log_write_failed", "error": self.last_error}})
+
+    @property
+    def queued(self) -> int:
+        return self._queue.qsize()
+
+    def stop(self) -> bool:
+        """Flush and stop the writer (once); True when everything queued reached the writer."""
+        if not self._stopped:
+            self._stopped = True
+            while True:
+                try:
+                    self._queue.put(_STOP_WRITER, timeout=self.stop_timeout_s)
+                    break
+                except queue.Full:
+                    log.error("%s: writer stuck, %d frame(s) not written", self.name, self.queued)
+                    return False
+        self._thread.join(self.stop_timeout_s)
+        if self._thread.is_alive():
+            log.error("%s: writer did not finish within %.1f s", self.name, self.stop_timeout_s)
+            return False
+        return True

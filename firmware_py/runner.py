@@ -2,7 +2,7 @@
 
     python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
         [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|frame|lockstep] [--duration S]
-        [--log FILE] [--listen-only] [--scenario demo]
+        [--log FILE] [--log-rotate-bytes N] [--listen-only] [--scenario demo] [--lock-memory]
 
 - ``--trigger clock`` (default): real-time rate keeper; frames are stamped with the monotonic
   clock when the receive thread gets them, cycles run on absolute deadlines.
@@ -16,13 +16,21 @@
 - ``--listen-only`` (shadow mode): everything is received and computed, nothing is sent; the
   would-be frames go to the shadow log ``<log>.shadow<ext>`` next to ``--log`` (same format,
   ``canlog.shadow_log_path``), and a summary to the log once per second (each frame at DEBUG).
-- ``--log FILE``: every received frame (through a ``can.Notifier`` listener, so the reader never
-  waits for the disk) and every sent frame (written explicitly: buses do not echo own frames),
-  in the format ``can.Logger`` picks from the extension (.log candump, .asc, .blf, ...), through
-  ``canlog.open_can_log`` (rotation by ``logging.rotate_max_bytes``, ``rotate_count`` files
-  kept, gzip if ``compress_rotated``; a log left by a previous run is moved aside). The start-up
-  report (versions, hashes, bus, real-time settings obtained) is logged and written next to it as
-  ``<log>.meta.json``.
+- ``--log FILE``: every received frame and every sent frame (buses do not echo own frames), in
+  the format ``can.Logger`` picks from the extension (.log candump, .asc, .blf, ...), through
+  ``canlog.open_can_log`` (rotation by ``logging.rotate_max_bytes`` or ``--log-rotate-bytes``,
+  ``rotate_count`` files kept, gzip if ``compress_rotated``; a log left by a previous run is
+  moved aside). Written on a thread of its own behind a bounded queue (``canlog.BackgroundLog``):
+  neither the receive thread nor the loop ever waits for the disk; a full queue drops frames, a
+  failing write (ENOSPC) loses its frame; both are counted (stats, summary, systemd STATUS) and
+  never change the controller's state or end the run. The start-up report (versions, hashes,
+  bus, real-time settings obtained, logging) is logged and written next to it as
+  ``<log>.meta.json`` (a failure to write it is counted the same way).
+- Real time (``runtime.realtime_priority``, ``runtime.cpu_affinity``; ``--lock-memory``:
+  mlockall): applied before any thread starts, so every thread inherits the CPUs and the locked
+  memory. The receive thread runs SCHED_FIFO one below the loop (``scheduler.receive_priority``),
+  the log writers and the gzip worker at normal scheduling. The cycle sends with timeout 0: a
+  full transmit queue is a bus error (the frame is dropped), never a wait.
 - systemd: ``READY=1`` once the loop starts, ``WATCHDOG=1`` only while cycles complete in time
   (``sdnotify.LoopWatchdog``), ``STOPPING=1`` at the end; no-ops outside systemd.
 - The bus state python-can reports (``bus.state``, where the backend knows it) is polled every
@@ -42,14 +50,22 @@
 - ``--scenario demo``: a second bus on the same channel plays plausible sensor frames at their
   cycle times, with a 150 ms sensor dropout at 0.6 s so the controller visibly goes SAFE and
   recovers after the debounce.
-- SIGINT/SIGTERM (systemd's KillSignal): the fail-safe command is sent once more, the logs
-  flushed, the bus closed, exit 0.
-- A broken configuration or an unusable bus: one error line, non-zero exit.
+- Stopping: SIGINT/SIGTERM (systemd's KillSignal; handlers installed before any thread starts)
+  end every trigger's loop within one period whatever the bus does (``StopRequest``); so does
+  ``--duration`` (wall time for clock and frame, simulation time for lockstep, whose clock only
+  moves with the plant's sensor sets).
+- Every way out of the loop, once the bus is open, sends the fail-safe command (fail-safe
+  currents and a SAFE status) exactly once, then flushes and closes the logs and the bus
+  (``BusSession.close``). Exit status: 0 after a signal or ``--duration``; 1 (``EXIT_CRASH``)
+  after an exception in the loop (logged with its traceback); 130 after a KeyboardInterrupt;
+  3 (``EXIT_BUS_ERROR``) when the bus or the log cannot be opened; 2 for a broken
+  configuration (``firmware_py.__main__``). Only SIGKILL (or a power cut) leaves without the
+  fail-safe frames: the damper drivers then de-energise on their own after
+  ``damper.command_hold_s``.
 """
 from __future__ import annotations
 
 import argparse
-import errno
 import logging
 import math
 import queue
@@ -62,46 +78,35 @@ import can
 import numpy as np
 
 from firmware_py import canlog, sdnotify, startup
-from firmware_py.bus import (BusOpenError, drop_delta, open_bus, read_drop_counters,
-                             resolve_bus_spec, set_receive_buffer)
+from firmware_py.bus import BusOpenError, drop_delta, open_bus, read_drop_counters, resolve_bus_spec
+from firmware_py.bus_session import (BUS_REOPEN_INTERVAL_S, RECEIVE_BACKOFF_MAX_S,  # noqa: F401
+                                     RECEIVE_BACKOFF_MIN_S, BusSession, ReceiveQueue,
+                                     ReceiveThreadCrashed, device_gone)
 from firmware_py.codec import FrameEncoder, load_database
 from firmware_py.config import load_config
 from firmware_py.runtime import ControllerCore
-from firmware_py.scheduler import ClockTrigger, FrameTrigger, apply_realtime
+from firmware_py.scheduler import (ClockTrigger, FrameTrigger, apply_realtime, lock_memory,
+                                   receive_priority)
 from firmware_py.types import ControllerState, ControlMode
 
 log = logging.getLogger("firmware_py.runner")
 
-EXIT_BUS_ERROR = 3
+# Exit statuses of ``run`` (2, a configuration error, comes from ``firmware_py.__main__``).
+EXIT_OK = 0            # stopped by SIGTERM/SIGINT or --duration
+EXIT_CRASH = 1         # an exception in the loop: fail-safe sent, logs flushed, then this
+EXIT_BUS_ERROR = 3     # the bus or the frame log could not be opened
+EXIT_INTERRUPTED = 130  # KeyboardInterrupt (a SIGINT before the handlers were installed)
 SCENARIOS = ("demo",)
 # How often the runner asks python-can for the bus state: a driver call on some backends, and a
 # bus-off lasts far longer than this; the core's recovery debounce (0.5 s) outlasts the interval,
-# so a persisting ERROR state keeps the controller SAFE without a gap.
+# so a persisting ERROR state keeps the controller SAFE without a gap. The frame logs' counters
+# are looked at on the same cadence.
 BUS_STATE_POLL_S = 0.2
-# Back-off of the receive thread after a failed recv, doubling per error in a row. The cap stays
-# below the recovery debounce (supervision.recovery_debounce_s, 0.5 s): a bus that keeps failing
-# is reported again before the last report's hold expires, so the controller stays SAFE without
-# a gap; and a link that comes back is read again within the cap.
-RECEIVE_BACKOFF_MIN_S = 0.01
-RECEIVE_BACKOFF_MAX_S = 0.2
-# Errors that mean the socket's device is gone (not merely down): only a new bus helps.
-DEVICE_GONE_ERRNOS = frozenset({errno.ENODEV, errno.ENXIO, errno.EBADF})
-# Between attempts to reopen a vanished bus: an interface re-created by udev or a script is back
-# within a second; trying faster only fills the log.
-BUS_REOPEN_INTERVAL_S = 1.0
 
 
 # What a stop request puts into the receive queue, in place of (stamp, message): it ends the
 # loop's queue wait at once (see StopRequest).
 STOP = object()
-
-
-def device_gone(exc: BaseException) -> bool:
-    """Whether a bus error says the device itself is gone (ENODEV/ENXIO/EBADF)."""
-    code = getattr(exc, "error_code", None)
-    if code is None:
-        code = getattr(exc, "errno", None)
-    return code in DEVICE_GONE_ERRNOS
 
 
 # ------------------------------------------------------------------------------------------------
@@ -171,57 +176,6 @@ class StopRequest:
         for signum in self.SIGNALS:
             previous[signum] = signal.signal(signum, self.on_signal)
         return previous
-
-
-# ------------------------------------------------------------------------------------------------
-# receiving
-# ------------------------------------------------------------------------------------------------
-class ReceiveQueue(can.Listener):
-    """Hands received frames to the control loop, stamped in the receiving thread.
-
-    A failing ``bus.recv`` (socketcan: ENETDOWN once the interface is set down, ENODEV, a closed
-    socket) reaches ``on_error`` in the Notifier's thread. The error goes to the loop as
-    ``(None, exc)`` (a bus error for the core) and the call returns True, i.e. handled: the
-    Notifier then keeps reading instead of ending its thread, so frames flow again once the
-    interface is back. Before returning, the thread backs off (RECEIVE_BACKOFF_*): a bus whose
-    recv fails at once on every call would otherwise spin and flood the queue.
-    """
-
-    def __init__(self, stamp, *, backoff_min_s: float | None = None, backoff_max_s: float | None = None):
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._stamp = stamp
-        self.backoff_min_s = RECEIVE_BACKOFF_MIN_S if backoff_min_s is None else backoff_min_s
-        self.backoff_max_s = RECEIVE_BACKOFF_MAX_S if backoff_max_s is None else backoff_max_s
-        self.errors = 0                 # receive errors in total
-        self.recoveries = 0             # times a frame arrived after a run of errors
-        self._consecutive_errors = 0
-        self._stopping = threading.Event()
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if self._consecutive_errors:
-            log.warning("receiving again after %d receive error(s)", self._consecutive_errors,
-                        extra={"fields": {"event": "receive_recovered", "errors": self._consecutive_errors}})
-            self._consecutive_errors = 0
-            self.recoveries += 1
-        self.queue.put((self._stamp(msg), msg))
-
-    def on_error(self, exc: Exception) -> bool:
-        self.errors += 1
-        self._consecutive_errors += 1
-        if self._consecutive_errors == 1:
-            log.warning("receive failed: %s; retrying", exc,
-                        extra={"fields": {"event": "receive_error", "error": str(exc)}})
-        self.queue.put((None, exc))
-        self._stopping.wait(self.backoff_s(self._consecutive_errors))
-        return True
-
-    def backoff_s(self, consecutive_errors: int) -> float:
-        """Pause after the n-th error in a row: doubling from the minimum, capped."""
-        return min(self.backoff_max_s, self.backoff_min_s * 2.0 ** min(consecutive_errors - 1, 30))
-
-    def stop(self) -> None:
-        """Ends a back-off pause at once (before ``Notifier.stop`` joins the thread)."""
-        self._stopping.set()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -318,19 +272,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="frame log; format by extension (.log candump, .asc, .blf)")
     p.add_argument("--listen-only", action="store_true", help="shadow mode: compute, never send")
     p.add_argument("--scenario", choices=SCENARIOS, help="built-in sensor scenario on the same channel")
+    p.add_argument("--log-rotate-bytes", type=int, metavar="N",
+                   help="rotate the frame log at N bytes (overrides logging.rotate_max_bytes)")
+    p.add_argument("--lock-memory", action="store_true",
+                   help="mlockall: keep every page in RAM (needs CAP_IPC_LOCK or LimitMEMLOCK)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
 
 class Runner:
-    """One controller run (``run()``) as the command line configured it.
+    """One controller run (``run()``) as the command line configured it: the loops.
 
+    The bus, its reader, the frame logs and reopening are the ``BusSession``'s (``session``).
     ``bus_factory(spec)`` opens each bus (the controller's, and the demo scenario's second one);
-    default ``firmware_py.bus.open_bus``. Tests pass buses of their own through it.
+    default ``firmware_py.bus.open_bus``. ``log_factory(path, logging_config)`` opens a frame log
+    writer; default ``canlog.open_can_log``. Tests pass their own through both.
     """
 
-    def __init__(self, args, config, *, bus_factory=open_bus):
+    def __init__(self, args, config, *, bus_factory=open_bus, log_factory=canlog.open_can_log):
         self.args = args
         self.config = config
         self.bus_factory = bus_factory
@@ -339,24 +299,61 @@ class Runner:
         self.send_failures = 0
         self._send_failing = False
         self.would_send = 0
+        self.fail_safe_sends = 0
+        self.crash: BaseException | None = None
         self.receiver: ReceiveQueue | None = None
-        self.frame_log: can.Listener | None = None
-        self.shadow_log: can.Listener | None = None
+        self.session = BusSession(None, config, None, bus_factory=bus_factory,
+                                  log_path=getattr(args, "log", None),
+                                  listen_only=getattr(args, "listen_only", False), log_factory=log_factory,
+                                  receive_priority=receive_priority(config.runtime.realtime_priority))
         self.notifier: sdnotify.SdNotifier | None = None
         self.watchdog: sdnotify.LoopWatchdog | None = None
+        self.trigger = None
+        self.core = None
         self._last_shadow_report = -math.inf
         self._next_bus_state_poll = -math.inf
         self._bus_state_pollable = True
+        self._log_failures_seen = (0, 0)
         self.bus_state_errors = 0
         self.t_origin = 0.0
         self.spec = None
-        self.can_notifier: can.Notifier | None = None
-        self._listeners: list = []
-        self._device_gone_since: float | None = None
-        self._next_reopen = -math.inf
-        self._reopen_failing = False
-        self.bus_reopens = 0
-        self.bus_reopen_failures = 0
+        self.realtime_warnings: list[str] = []
+        self.memory_lock_warning: str | None = None
+        self.startup: dict | None = None
+        self.sidecar_error: str | None = None
+
+    # -- the session's parts, as the loops and the tests see them ------------------------------
+    @property
+    def bus(self):
+        return self.session.bus
+
+    @bus.setter
+    def bus(self, bus) -> None:
+        self.session.bus = bus
+
+    @property
+    def frame_log(self):
+        return self.session.frame_log
+
+    @frame_log.setter
+    def frame_log(self, listener) -> None:
+        self.session.frame_log = listener
+
+    @property
+    def shadow_log(self):
+        return self.session.shadow_log
+
+    @shadow_log.setter
+    def shadow_log(self, listener) -> None:
+        self.session.shadow_log = listener
+
+    @property
+    def bus_reopens(self) -> int:
+        return self.session.bus_reopens
+
+    @property
+    def bus_reopen_failures(self) -> int:
+        return self.session.bus_reopen_failures
 
     @property
     def stop_requested(self) -> bool:
@@ -370,7 +367,10 @@ class Runner:
         """As a SIGINT/SIGTERM would (usable from any thread)."""
         self.stop.on_signal(signum, _frame)
 
-    def send(self, frames, now_wall: float) -> None:
+    # -- sending -------------------------------------------------------------------------------
+    def send(self, frames, now_wall: float, timeout: float = 0.0) -> None:
+        """Sends without waiting (``timeout`` 0 inside the cycle): a full transmit queue is a
+        bus error like any failed send, and the frame is dropped."""
         for frame_id, data in frames:
             msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
                               timestamp=now_wall, is_rx=False)
@@ -382,11 +382,11 @@ class Runner:
                     log.debug("shadow: would send 0x%03X %s", frame_id, data.hex())
                 continue
             try:
-                self.bus.send(msg, timeout=self.config.runtime.period_s)
+                self.bus.send(msg, timeout=timeout)
             except (can.CanError, OSError) as exc:
                 self.send_failures += 1
                 self.core.report_bus_error(self._now_core(), f"send failed: {exc}")
-                self._note_device_gone(exc)
+                self.session.note_error(exc)
                 if not self._send_failing:
                     self._send_failing = True
                     log.warning("send failed: %s (frames that cannot be sent are dropped)", exc,
@@ -407,16 +407,33 @@ class Runner:
                      extra={"fields": {"event": "shadow", "currents_A": list(self.core.last_currents_A),
                                        "state": self.core.state.name}})
 
+    def send_fail_safe(self, reason: str) -> None:
+        """The fail-safe command and a SAFE status, once per run, on every way out of it.
+
+        Outside the cycle, so it may wait up to one period for room in the transmit queue."""
+        if self.fail_safe_sends or self.core is None or self.bus is None:
+            return
+        self.fail_safe_sends += 1
+        final = self.core.safe_frames(self._now_core(), cause=f"shutdown ({reason})")
+        self.send(final, time.time(), timeout=self.config.runtime.period_s)
+        log.info("fail-safe command sent (%s)", reason,
+                 extra={"fields": {"event": "fail_safe_sent", "reason": reason}})
+
     def _now_core(self) -> float:
         if self.args.trigger == "lockstep":
-            return self.trigger.now_s
+            return self.trigger.now_s if self.trigger is not None else 0.0
         return time.monotonic() if self.args.trigger == "clock" else time.time()
 
+    # -- housekeeping between cycles -----------------------------------------------------------
     def poll_bus_state(self, now_mono: float) -> None:
-        """At most every BUS_STATE_POLL_S: python-can's bus state; ERROR is a bus error."""
-        if not self._bus_state_pollable or now_mono < self._next_bus_state_poll:
+        """At most every BUS_STATE_POLL_S: python-can's bus state (ERROR is a bus error) and the
+        frame logs' failure counters (into the stats and systemd's STATUS)."""
+        if now_mono < self._next_bus_state_poll:
             return
         self._next_bus_state_poll = now_mono + BUS_STATE_POLL_S
+        self._poll_log_failures()
+        if not self._bus_state_pollable:
+            return
         try:
             state = self.bus.state
         # python-can backends that cannot report a bus state raise NotImplementedError from
@@ -429,55 +446,32 @@ class Runner:
             self.bus_state_errors += 1
             self.core.report_bus_error(self._now_core(), "bus state ERROR (bus-off)")
 
-    def _note_device_gone(self, exc: BaseException) -> None:
-        if self._device_gone_since is None and device_gone(exc):
-            self._device_gone_since = time.monotonic()
-            log.warning("bus device gone (%s): reopening it every %.1f s", exc, BUS_REOPEN_INTERVAL_S,
-                        extra={"fields": {"event": "bus_gone", "error": str(exc)}})
+    def _poll_log_failures(self) -> None:
+        counts = (self.session.log_write_failures() + (self.sidecar_error is not None),
+                  self.session.log_frames_dropped())
+        if counts == self._log_failures_seen:
+            return
+        self._log_failures_seen = counts
+        stats = self.core.stats
+        stats.log_write_failures, stats.log_frames_dropped = counts
+        if self.notifier is not None:
+            errors = "; ".join(x.last_error for x in self.session.logs if x.last_error)
+            self.notifier.status(f"running on {self.spec.describe()}; frame log failing: "
+                                 f"{counts[0]} write failure(s), {counts[1]} frame(s) dropped"
+                                 + (f" ({errors})" if errors else ""))
 
     def maybe_reopen_bus(self, now_mono: float) -> None:
-        """Once the device is gone: at most every BUS_REOPEN_INTERVAL_S, a new bus from
-        ``bus_factory``; on success the reader moves to it (the old one is shut down)."""
-        if self._device_gone_since is None or now_mono < self._next_reopen:
-            return
-        self._next_reopen = now_mono + BUS_REOPEN_INTERVAL_S
-        try:
-            new_bus = self.bus_factory(self.spec)
-        except (BusOpenError, can.CanError, OSError, ValueError) as exc:
-            self.bus_reopen_failures += 1
-            if not self._reopen_failing:
-                self._reopen_failing = True
-                log.warning("bus %s cannot be reopened yet: %s (retrying)", self.spec.describe(), exc,
-                            extra={"fields": {"event": "bus_reopen_failed", "error": str(exc)}})
-            return
-        # The reader thread ends within one back-off (it is in recv or waiting after an error);
-        # the controller is SAFE without a bus, so the pause costs nothing it has not lost.
-        if self.can_notifier is not None:
-            # Notifier.stop() stops its listeners too: the receive queue and the frame log go on.
-            for listener in self._listeners:
-                self.can_notifier.remove_listener(listener)
-            self.can_notifier.stop()
-        old, self.bus = self.bus, new_bus
-        try:
-            old.shutdown()
-        except (can.CanError, OSError) as exc:   # a socket of a vanished device may not close cleanly
-            log.info("closing the vanished bus: %s", exc)
-        set_receive_buffer(new_bus, self.config.bus.receive_buffer_bytes)
-        self.can_notifier = can.Notifier(new_bus, self._listeners, timeout=0.05)
-        self.bus_reopens += 1
-        gone_s = now_mono - self._device_gone_since
-        self._device_gone_since = None
-        self._reopen_failing = False
-        self._bus_state_pollable = True
-        log.warning("bus %s reopened after %.1f s", self.spec.describe(), gone_s,
-                    extra={"fields": {"event": "bus_reopened", "gone_s": gone_s}})
+        if self.session.maybe_reopen(now_mono):
+            self._bus_state_pollable = True
 
     def handle_received(self, stamp, msg) -> list:
         if msg is STOP:
             return []
-        if stamp is None:  # the Notifier's reader failed: the bus is unusable
+        if stamp is None:  # the reader failed: the bus is unusable (or the reader itself broke)
+            if isinstance(msg, ReceiveThreadCrashed):
+                raise msg
             self.core.report_bus_error(self._now_core(), f"receive failed: {msg}")
-            self._note_device_gone(msg)
+            self.session.note_error(msg)
             return []
         if self.args.trigger == "clock":
             self.core.on_frame(msg.arbitration_id, bytes(msg.data), stamp,
@@ -488,6 +482,7 @@ class Runner:
                                  is_extended=msg.is_extended_id, is_error_frame=msg.is_error_frame,
                                  is_remote=msg.is_remote_frame)
 
+    # -- the run -------------------------------------------------------------------------------
     def run(self) -> int:
         args, config = self.args, self.config
         mode = ControlMode.from_cli(args.mode) if args.mode else None
@@ -497,93 +492,109 @@ class Runner:
         # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
         self.receiver = receiver = ReceiveQueue(stamp, backoff_max_s=min(
             RECEIVE_BACKOFF_MAX_S, config.supervision.recovery_debounce_s / 2))
+        session = self.session
+        session.spec, session.receiver = spec, receiver
         # Before any thread starts: a signal from now on ends the loop whatever the bus does,
-        # and every thread inherits the scheduling and the CPUs.
+        # and every thread inherits the scheduling, the CPUs and the locked memory.
         self.stop.wake(receiver.queue)
         self.stop.install()
-        apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
-        self.bus = self.bus_factory(spec)
+        self.realtime_warnings = apply_realtime(config.runtime.realtime_priority, config.runtime.cpu_affinity)
+        if getattr(args, "lock_memory", False):
+            self.memory_lock_warning = lock_memory()
         scenario_bus = None
         scenario = None
         drops_before = read_drop_counters(spec.interface, spec.channel)
+        code = EXIT_OK
+        t_start_wall = time.time()
         try:
-            granted, _ = set_receive_buffer(self.bus, config.bus.receive_buffer_bytes)
-            log.info("bus %s open%s", spec.describe(),
-                     f", receive buffer {granted} bytes" if granted else "")
-            if args.log:
-                try:
-                    self.frame_log = canlog.open_can_log(args.log, config.logging)
-                    if args.listen_only:
-                        self.shadow_log = canlog.open_can_log(canlog.shadow_log_path(args.log),
-                                                              config.logging)
-                except (OSError, ValueError) as exc:
-                    raise BusOpenError(f"cannot write frame log {args.log}: {exc}") from None
-            if args.scenario == "demo":
-                scenario_bus = self.bus_factory(spec)
-                scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
-                                        period_s=config.runtime.period_s)
-            self._listeners = [receiver] + ([self.frame_log] if self.frame_log else [])
-            self.can_notifier = can.Notifier(self.bus, self._listeners, timeout=0.05)
-            # after apply_realtime(): the report shows the scheduling actually obtained
-            report = startup.startup_report(
-                config, {"interface": spec.interface, "channel": spec.channel,
-                         "bitrate": config.bus.bitrate, "source": spec.source},
-                startup.current_realtime_info(config.runtime.realtime_priority,
-                                              tuple(config.runtime.cpu_affinity)))
-            startup.log_startup(report, log)
-            if args.log:
-                startup.write_sidecar(report, args.log)
-            self.notifier = sdnotify.SdNotifier()
-            self.watchdog = sdnotify.LoopWatchdog(self.notifier, config.runtime.period_s)
-            if scenario is not None:
-                scenario.start()
-            self.notifier.ready(status=f"running on {spec.describe()}"
-                                + (" (shadow)" if args.listen_only else ""))
-            t_start_wall = time.time()
-            if args.trigger == "clock":
-                self._run_clock(receiver, t_start_wall)
-            elif args.trigger == "lockstep":
-                self._run_lockstep(receiver)
-            else:
-                self._run_frame(receiver, t_start_wall)
-            t_end = self._now_core()
-            reason = self.stop_reason or "duration"
-            final = self.core.safe_frames(t_end, cause=f"shutdown ({reason})")
-            self.send(final, time.time())
-            log.info("fail-safe command sent (%s)", reason,
-                     extra={"fields": {"event": "fail_safe_sent", "reason": reason}})
-            duration = time.time() - t_start_wall
+            try:
+                session.open()
+                if args.scenario == "demo":
+                    scenario_bus = self.bus_factory(spec)
+                    scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
+                                            period_s=config.runtime.period_s)
+                self._report_startup()
+                self.notifier = sdnotify.SdNotifier()
+                self.watchdog = sdnotify.LoopWatchdog(self.notifier, config.runtime.period_s)
+                session.start_receiving()
+                if scenario is not None:
+                    scenario.start()
+                self.notifier.ready(status=f"running on {spec.describe()}"
+                                    + (" (shadow)" if args.listen_only else ""))
+                t_start_wall = time.time()
+                if args.trigger == "clock":
+                    self._run_clock(receiver, t_start_wall)
+                elif args.trigger == "lockstep":
+                    self._run_lockstep(receiver)
+                else:
+                    self._run_frame(receiver, t_start_wall)
+            except BusOpenError:
+                raise
+            except KeyboardInterrupt:
+                self.stop.request("KeyboardInterrupt")
+                code = EXIT_INTERRUPTED
+            except Exception as exc:  # noqa: BLE001 - any failure: fail-safe first, then report it
+                self.crash = exc
+                self.stop.request(f"crash: {type(exc).__name__}")
+                log.error("controller loop failed: %r", exc, exc_info=True,
+                          extra={"fields": {"event": "crash", "error": repr(exc)}})
+                code = EXIT_CRASH
+            finally:
+                self.send_fail_safe(self.stop_reason or "duration")
         finally:
             if self.notifier is not None:
                 self.notifier.stopping()
             if scenario is not None:
                 scenario.stop_event.set()
                 scenario.join(timeout=1.0)
-            if receiver is not None:
-                receiver.stop()
-            if self.can_notifier is not None:
-                self.can_notifier.stop()
-            if self.frame_log is not None:
-                self.frame_log.stop()
-            if self.shadow_log is not None:
-                self.shadow_log.stop()
-            self.bus.shutdown()
+            session.close()
             if scenario_bus is not None:
                 scenario_bus.shutdown()
             if self.notifier is not None:
                 self.notifier.close()
+        self._poll_log_failures()
+        duration = time.time() - t_start_wall
         drops = drop_delta(drops_before, read_drop_counters(spec.interface, spec.channel))
         print(self.summary(duration, drops, scenario))
-        return 0
+        return code
+
+    def _report_startup(self) -> None:
+        """The start-up report after apply_realtime(): it shows the scheduling obtained. A
+        sidecar that cannot be written is a log write failure: counted, never fatal."""
+        config, spec = self.config, self.spec
+        rt_info = startup.current_realtime_info(config.runtime.realtime_priority,
+                                                tuple(config.runtime.cpu_affinity))
+        rt_info["receive_priority"] = self.session.receive_priority
+        rt_info["memory_locked"] = (None if not getattr(self.args, "lock_memory", False)
+                                    else self.memory_lock_warning is None)
+        if self.memory_lock_warning:
+            rt_info["memory_lock_warning"] = self.memory_lock_warning
+        if self.realtime_warnings:
+            rt_info["warnings"] = list(self.realtime_warnings)
+        report = startup.startup_report(
+            config, {"interface": spec.interface, "channel": spec.channel,
+                     "bitrate": config.bus.bitrate, "source": spec.source}, rt_info)
+        report["logging"] = startup.logging_info(self.args.log, config.logging)
+        if self.args.log:
+            try:
+                startup.write_sidecar(report, self.args.log)
+            except OSError as exc:
+                self.sidecar_error = str(exc)
+                report["logging"]["sidecar_error"] = str(exc)
+                log.error("start-up report not written next to the log: %s", exc,
+                          extra={"fields": {"event": "log_write_failed", "error": str(exc)}})
+        startup.log_startup(report, log)
+        self.startup = report
 
     def _run_clock(self, receiver: ReceiveQueue, t_start_wall: float) -> None:
         config = self.config
         self.trigger = trigger = ClockTrigger(self.core, config.runtime.period_s,
                                               gc_control=config.runtime.gc_freeze)
         q = receiver.queue
+        stop = self.stop
 
         def idle(deadline: float) -> None:
-            while not self.stop_requested:
+            while not stop.requested:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return
@@ -598,12 +609,12 @@ class Runner:
         try:
             end = None if self.args.duration is None else trigger.t0 + self.args.duration
             watchdog = self.watchdog
-            while not self.stop_requested:
+            while not stop.requested:
                 overruns = trigger.overruns
                 t_cycle, frames = trigger.step(idle)
                 watchdog.cycle_completed(overrun=trigger.overruns != overruns)
                 watchdog.poll()
-                if self.stop_requested:
+                if stop.requested:
                     break
                 self.send(frames, time.time())
                 self.poll_bus_state(time.monotonic())
@@ -618,8 +629,9 @@ class Runner:
         self.trigger = trigger = FrameTrigger(self.core, period)
         self.t_origin = t_start_wall
         q = receiver.queue
+        stop = self.stop
         end = None if self.args.duration is None else t_start_wall + self.args.duration
-        while not self.stop_requested and (end is None or time.time() < end):
+        while not stop.requested and (end is None or time.time() < end):
             try:
                 stamp, msg = q.get(timeout=period)
             except queue.Empty:
@@ -641,8 +653,9 @@ class Runner:
         from firmware_py.lockstep import LockstepTrigger  # noqa: PLC0415
         self.trigger = trigger = LockstepTrigger.from_config(self.core, self.config)
         q = receiver.queue
+        stop = self.stop
         poll_s = min(self.config.runtime.period_s, trigger.set_timeout_s / 4)
-        while not self.stop_requested:
+        while not stop.requested:
             try:
                 stamp, msg = q.get(timeout=poll_s)
             except queue.Empty:
@@ -680,6 +693,15 @@ class Runner:
         if self.receiver is not None and self.receiver.errors:
             lines.append(f"receive errors: {self.receiver.errors} "
                          f"(receiving again {self.receiver.recoveries} time(s))")
+        for frame_log in self.session.logs:
+            lines.append(f"{frame_log.name}: {frame_log.written} frames written"
+                         + (f", {frame_log.write_failures} write failure(s) (last {frame_log.last_error})"
+                            if frame_log.write_failures else "")
+                         + (f", {frame_log.dropped} dropped (queue full)" if frame_log.dropped else ""))
+        if self.sidecar_error:
+            lines.append(f"start-up report not written: {self.sidecar_error}")
+        if self.crash is not None:
+            lines.append(f"crash:      {self.crash!r} (fail-safe command sent)")
         if self.bus_reopens or self.bus_reopen_failures:
             lines.append(f"bus reopened: {self.bus_reopens} time(s) "
                          f"({self.bus_reopen_failures} failed attempt(s) while the device was gone)")
@@ -706,7 +728,9 @@ class Runner:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    config = load_config(args.config)
+    overrides = (None if args.log_rotate_bytes is None
+                 else {"logging": {"rotate_max_bytes": args.log_rotate_bytes}})
+    config = load_config(args.config, overrides)
     setup_logging(-1 if args.quiet else args.verbose)
     runner = Runner(args, config)
     try:

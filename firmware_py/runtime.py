@@ -136,6 +136,10 @@ class RuntimeStats:
     state_cycles: dict = field(default_factory=dict)           # ControllerState -> cycles
     law_errors: int = 0
     law_nonfinite: int = 0
+    # The frame log (written off the cycle thread by the runner): counted, never a fault of the
+    # controller's state.
+    log_write_failures: int = 0
+    log_frames_dropped: int = 0
 
 
 def _load_control_law(config):

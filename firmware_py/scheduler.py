@@ -12,6 +12,9 @@ runs, never a burst of catch-up cycles.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
 import gc
 import logging
 import math
@@ -200,7 +203,11 @@ class ClockTrigger:
 
 
 def apply_realtime(priority: int, cpu_affinity: tuple[int, ...] | list[int]) -> list[str]:
-    """SCHED_FIFO priority (0 = leave) and CPU pinning (empty = leave); returns warnings."""
+    """SCHED_FIFO priority (0 = leave) and CPU pinning (empty = leave); returns warnings.
+
+    Both apply to the calling thread and are inherited by the threads it starts afterwards:
+    call it before any thread starts (threads that must run otherwise say so themselves, with
+    ``set_thread_scheduling``)."""
     warnings = []
     if cpu_affinity:
         try:
@@ -221,3 +228,63 @@ def apply_realtime(priority: int, cpu_affinity: tuple[int, ...] | list[int]) -> 
     for text in warnings:
         log.warning(text)
     return warnings
+
+
+def receive_priority(loop_priority: int) -> int:
+    """The receive thread's SCHED_FIFO priority: one below the control loop's (0: none).
+
+    Below, not above: a babbling node must not starve the cycle (under SCHED_FIFO a higher
+    priority thread always runs first), and the frames wait in the socket buffer meanwhile; not
+    normal scheduling: the reader still preempts everything else on the CPU, so frames are
+    stamped as soon as the loop idles, which it does most of each period.
+    """
+    return max(1, loop_priority - 1) if loop_priority > 0 else 0
+
+
+def set_thread_scheduling(priority: int) -> str | None:
+    """The calling thread's scheduling: SCHED_FIFO ``priority``, or normal scheduling for 0.
+
+    Normal scheduling is only set when the thread inherited a real-time policy (a disk writer
+    must never compete with the loop); lowering is always permitted. Returns a warning or None.
+    """
+    try:
+        current = os.sched_getscheduler(0)
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        elif current in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError) as exc:
+        return f"thread scheduling (priority {priority}) not applied: {exc}"
+    return None
+
+
+# <sys/mman.h> on Linux
+MCL_CURRENT = 1
+MCL_FUTURE = 2
+
+
+def lock_memory() -> str | None:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault of the loop waits for the disk.
+
+    Needs CAP_IPC_LOCK or an RLIMIT_MEMLOCK above the process size (systemd: LimitMEMLOCK=).
+    Returns None when locked, else the warning (logged; the controller runs unlocked).
+    """
+    name = ctypes.util.find_library("c") or "libc.so.6"
+    try:
+        libc = ctypes.CDLL(name, use_errno=True)
+        result = libc.mlockall(MCL_CURRENT | MCL_FUTURE)
+    except (OSError, AttributeError) as exc:
+        warning = f"memory not locked: mlockall unavailable ({exc})"
+    else:
+        if result == 0:
+            log.info("memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
+            return None
+        code = ctypes.get_errno()
+        warning = (f"memory not locked: mlockall failed ({errno_name(code)}: {os.strerror(code)}); "
+                   "needs CAP_IPC_LOCK or LimitMEMLOCK=infinity in the systemd unit")
+    log.warning(warning)
+    return warning
+
+
+def errno_name(code: int) -> str:
+    return errno.errorcode.get(code, str(code))

@@ -4,7 +4,9 @@ The unit template ships with the package (``firmware_py/data/susp-controller.ser
 fills it from the validated configuration: the configuration path, the Python interpreter that
 has this package installed, the CAN log path, ``WatchdogSec``, ``LimitRTPRIO`` (from
 ``runtime.realtime_priority``), ``CPUAffinity`` (from ``runtime.cpu_affinity``) and, for
-socketcan, a dependency on the CAN network device. ``install`` writes the unit into a unit
+socketcan, a dependency on the CAN network device. The service always rotates its log
+(``--log-rotate-bytes`` when the configuration sets no rotation) and locks its memory
+(``--lock-memory`` with ``LimitMEMLOCK=infinity``). ``install`` writes the unit into a unit
 directory (keeping the previous one as ``<unit>.previous`` for a roll-back); enabling and starting
 stay explicit ``systemctl`` steps, printed at the end.
 """
@@ -28,6 +30,10 @@ DEFAULT_LOG_PATH = "/var/log/susp-controller/can.log"
 # 1 s: a hundred 10 ms cycles; the loop watchdog withholds pings after ten missed cycles, so a
 # stalled loop is restarted within about a second while scheduling noise never trips it.
 DEFAULT_WATCHDOG_S = 1.0
+# The service always logs, so it always rotates: when the configuration sets no rotation
+# (logging.rotate_max_bytes = 0), the unit rotates at 64 MiB. With rotate_count files kept
+# (default 10, gzip ~5:1 on candump text) the log directory stays below ~200 MiB.
+DEFAULT_SERVICE_ROTATE_BYTES = 64 << 20
 PLACEHOLDER = re.compile(r"@[A-Z_]+@")
 
 
@@ -67,6 +73,10 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
     user_lines = (f"User={user}" if user else
                   "# No fixed account: a transient system user owns the log directory\nDynamicUser=yes")
     args = list(extra_args) + (["--listen-only"] if listen_only else [])
+    if config.logging.rotate_max_bytes == 0:
+        args += ["--log-rotate-bytes", str(DEFAULT_SERVICE_ROTATE_BYTES)]
+    # LimitMEMLOCK=infinity in the unit lets the runner lock its memory (mlockall).
+    args.append("--lock-memory")
     fields = {
         "CHANNEL": f"{bus.interface}:{bus.channel}",
         "BUS_DEPENDENCY_LINES": bus_lines,

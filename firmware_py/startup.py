@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import firmware_py
 from dbc import dbc_path
-from firmware_py.canlog import meta_path
+from firmware_py.canlog import LOG_QUEUE_FRAMES, meta_path
 
 REPORT_SCHEMA = 1
 RCMAP_RESOURCE = "rcmap.npz"
@@ -136,3 +136,13 @@ def write_sidecar(report: Mapping[str, Any], log_path: str | os.PathLike) -> Pat
     partial.write_text(json.dumps(report, indent=2, sort_keys=True, default=str) + "\n", "utf-8")
     os.replace(partial, target)
     return target
+
+
+def logging_info(log_path: str | os.PathLike | None, logging_config: Any) -> dict:
+    """How the frame log is written: path, rotation and the writer queue's bound (a full queue
+    drops frames, counted; a failing write is counted; neither ever stops the controller)."""
+    return {"path": str(log_path) if log_path else None,
+            "rotate_max_bytes": logging_config.rotate_max_bytes,
+            "rotate_count": logging_config.rotate_count,
+            "compress_rotated": logging_config.compress_rotated,
+            "queue_frames": LOG_QUEUE_FRAMES}

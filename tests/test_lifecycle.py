@@ -6,6 +6,9 @@ and send a real SIGTERM/SIGINT; a python-can bus in this process hears what the 
 """
 from __future__ import annotations
 
+import errno
+import json
+import logging
 import os
 import queue
 import secrets
@@ -20,7 +23,7 @@ import uuid
 import can
 import pytest
 
-from firmware_py import runner
+from firmware_py import bus_session, canlog, runner, scheduler
 from firmware_py.bus import set_receive_buffer
 from firmware_py.codec import DAMPER_CMD, SUSP_STATUS, FrameDecoder, FrameEncoder
 from firmware_py.config import load_config
@@ -283,3 +286,324 @@ def test_duration_ends_a_real_process_on_a_silent_bus(group, trigger):
     assert process.returncode == 0, err
     assert "(ended by duration)" in out
     assert _is_fail_safe(_decoded([m for _, m in heard]))
+
+
+# ------------------------------------------------------------------------------------------------
+# every way out of the loop: fail-safe frames once, the log flushed
+# ------------------------------------------------------------------------------------------------
+class EnospcWriter(can.Listener):
+    """A frame log on a full disk: every write fails as a write(2) would."""
+
+    def __init__(self):
+        self.attempts = 0
+        self.stops = 0
+
+    def on_message_received(self, msg):
+        self.attempts += 1
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def stop(self):
+        self.stops += 1
+
+
+def _demo_run(tmp_path, *, log_name="run.log", duration=0.6, trigger="clock", extra=(), **runner_kwargs):
+    """A Runner on a virtual bus with the demo sensors; returns (runner, exit status, frames
+    heard on the bus, captured INFO records of the runner)."""
+    channel = f"life-{uuid.uuid4().hex[:8]}"
+    argv = ["--interface", "virtual", "--channel", channel, "--trigger", trigger, "--scenario", "demo",
+            "--duration", str(duration), "-q", *extra]
+    if log_name:
+        argv += ["--log", str(tmp_path / log_name)]
+    r = runner.Runner(runner.build_parser().parse_args(argv), CONFIG, **runner_kwargs)
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("firmware_py.runner")
+    logger.addHandler(handler)
+    old_level = logger.level
+    logger.setLevel(logging.INFO)
+    try:
+        with can.Bus(interface="virtual", channel=channel) as observer:
+            code = r.run()
+            heard = []
+            while (msg := observer.recv(timeout=0.05)) is not None:
+                heard.append(msg)
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+    return r, code, [m for m in heard if m.arbitration_id in (DAMPER_CMD, SUSP_STATUS)], records
+
+
+def _fail_safe_records(records):
+    return [rec for rec in records if getattr(rec, "fields", {}).get("event") == "fail_safe_sent"]
+
+
+def _logged_sent(path):
+    with can.LogReader(str(path)) as reader:
+        return [m for m in reader if m.arbitration_id in (DAMPER_CMD, SUSP_STATUS)]
+
+
+def _fail_after(n_calls, exc_type):
+    plain = runner.ControllerCore.cycle
+    calls = []
+
+    def cycle(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) > n_calls:
+            raise exc_type("injected")
+        return plain(self, *args, **kwargs)
+    return cycle
+
+
+@pytest.mark.parametrize("how, expected_code", [
+    ("duration", runner.EXIT_OK),
+    ("cycle raises", runner.EXIT_CRASH),
+    ("frame handling raises", runner.EXIT_CRASH),
+    ("KeyboardInterrupt", runner.EXIT_INTERRUPTED),
+])
+def test_every_way_out_sends_the_fail_safe_command_once_and_flushes_the_log(
+        how, expected_code, tmp_path, monkeypatch, restore_signals):
+    if how == "cycle raises":
+        monkeypatch.setattr(runner.ControllerCore, "cycle", _fail_after(20, RuntimeError))
+    elif how == "KeyboardInterrupt":
+        monkeypatch.setattr(runner.ControllerCore, "cycle", _fail_after(20, KeyboardInterrupt))
+    elif how == "frame handling raises":
+        plain = runner.ControllerCore.on_frame
+        seen = []
+
+        def on_frame(self, *args, **kwargs):
+            seen.append(1)
+            if len(seen) > 50:
+                raise ValueError("injected")
+            return plain(self, *args, **kwargs)
+        monkeypatch.setattr(runner.ControllerCore, "on_frame", on_frame)
+    r, code, heard, records = _demo_run(tmp_path, duration=2.0 if how != "duration" else 0.6)
+    assert code == expected_code
+    assert r.fail_safe_sends == 1 and len(_fail_safe_records(records)) == 1
+    assert _is_fail_safe(_decoded(heard))
+    logged = _logged_sent(tmp_path / "run.log")           # flushed: the last frames are in it
+    assert _is_fail_safe(_decoded(logged))
+    assert [(m.arbitration_id, bytes(m.data)) for m in logged[-2:]] == \
+        [(m.arbitration_id, bytes(m.data)) for m in heard[-2:]]
+    shutdowns = [t for t in r.core.transitions if t.cause.startswith("shutdown")]
+    assert len(shutdowns) <= 1                           # at most one entry into SAFE for it
+    if expected_code == runner.EXIT_CRASH:
+        assert r.crash is not None and "injected" in str(r.crash)
+
+
+def test_a_full_disk_never_stops_the_loop_and_is_counted(tmp_path, restore_signals):
+    writers = []
+
+    def full_disk(path, logging_config):
+        writers.append(EnospcWriter())
+        return writers[-1]
+
+    r, code, heard, _ = _demo_run(tmp_path, duration=1.0, log_factory=full_disk)
+    assert code == runner.EXIT_OK
+    # the loop ran its cycles and sent its frames as on a healthy disk
+    assert r.core.stats.cycles >= 0.9 / CONFIG.runtime.period_s
+    assert r.core.state == ControllerState.SAFE and _is_fail_safe(_decoded(heard))
+    (writer,) = writers
+    assert writer.attempts > 100 and writer.stops == 1
+    assert r.core.stats.log_write_failures == writer.attempts
+    assert r.frame_log.last_error.startswith("ENOSPC")
+    assert "write failure(s)" in r.summary(1.0, None, None)
+
+
+def test_the_loop_never_waits_for_the_disk():
+    release, writing = threading.Event(), threading.Event()
+
+    class StuckWriter(can.Listener):
+        written = []
+
+        def on_message_received(self, msg):
+            writing.set()
+            release.wait(10)
+            self.written.append(msg)
+
+    background = canlog.BackgroundLog(StuckWriter(), max_queued=5)
+    msgs = [can.Message(arbitration_id=i, data=b"") for i in range(20)]
+    background.on_message_received(msgs[0])
+    assert writing.wait(5)                               # the writer is stuck on frame 0
+    started = time.monotonic()
+    for msg in msgs[1:]:
+        background.on_message_received(msg)
+    enqueue_s = time.monotonic() - started
+    assert enqueue_s < 1.0                               # far below the writer's 10 s wait
+    # one frame is with the writer, five wait in the queue, the rest are dropped and counted
+    assert background.dropped == 20 - 5 - 1
+    release.set()
+    assert background.stop() and background.stop()       # stopping twice is harmless
+    assert [m.arbitration_id for m in StuckWriter.written] == list(range(6))
+    background.on_message_received(msgs[0])              # after the stop: ignored
+    assert background.written == 6
+
+
+def test_a_crashing_receive_listener_ends_the_run_fail_safe(restore_signals):
+    receiver = runner.ReceiveQueue(lambda msg: msg.timestamp)
+
+    class Broken(can.Listener):
+        def on_message_received(self, msg):
+            raise ZeroDivisionError("bug")
+
+    channel = f"life-{uuid.uuid4().hex[:8]}"
+    with can.Bus(interface="virtual", channel=channel) as bus, \
+            can.Bus(interface="virtual", channel=channel) as peer:
+        reader = bus_session.ReceiveThread(bus, receiver, Broken(), poll_s=0.01)
+        reader.start()
+        peer.send(can.Message(arbitration_id=0x110, data=bytes(8), is_extended_id=False))
+        stamp, item = receiver.queue.get(timeout=5)       # the frame itself went to the queue
+        assert stamp is not None
+        stamp, item = receiver.queue.get(timeout=5)
+        reader.join(5)
+        assert stamp is None and isinstance(item, bus_session.ReceiveThreadCrashed)
+        assert not reader.is_alive()
+    r = runner.Runner(runner.build_parser().parse_args(["--interface", "virtual"]), CONFIG)
+    with pytest.raises(bus_session.ReceiveThreadCrashed):
+        r.handle_received(None, item)
+
+
+# ------------------------------------------------------------------------------------------------
+# the frame log in every format: stopped once, exit 0, read back
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_each_log_format_is_written_stopped_once_and_read_back(suffix, tmp_path, restore_signals,
+                                                               capsys):
+    code = runner.main(["--interface", "virtual", "--channel", f"life-{uuid.uuid4().hex[:8]}",
+                        "--scenario", "demo", "--duration", "0.5", "--log", str(tmp_path / f"run{suffix}"),
+                        "-q"])
+    out = capsys.readouterr().out
+    assert code == runner.EXIT_OK
+    with can.LogReader(str(tmp_path / f"run{suffix}")) as reader:
+        frames = list(reader)
+    ids = {m.arbitration_id for m in frames}
+    assert {0x110, 0x120, 0x121, DAMPER_CMD, SUSP_STATUS} <= ids
+    sent = [m for m in frames if m.arbitration_id in (DAMPER_CMD, SUSP_STATUS)]
+    assert len(sent) >= 2 * 0.4 / CONFIG.runtime.period_s
+    assert _is_fail_safe(_decoded(sent))
+    written = int(out.split("frame log: ")[1].split(" frames written")[0])
+    assert written == len(frames)
+
+
+def test_the_rotation_option_rotates_the_log(tmp_path, restore_signals, capsys):
+    code = runner.main(["--interface", "virtual", "--channel", f"life-{uuid.uuid4().hex[:8]}",
+                        "--scenario", "demo", "--duration", "0.6", "--log", str(tmp_path / "run.log"),
+                        "--log-rotate-bytes", "4096", "-q"])
+    assert code == runner.EXIT_OK
+    rotated = sorted(tmp_path.glob("run_*.log*"))
+    assert rotated
+    frames = [m for path in rotated + [tmp_path / "run.log"] for m in can.LogReader(str(path))]
+    written = int(capsys.readouterr().out.split("frame log: ")[1].split(" frames written")[0])
+    assert len(frames) == written
+
+
+# ------------------------------------------------------------------------------------------------
+# real-time habits
+# ------------------------------------------------------------------------------------------------
+class FullQueueBus(can.BusABC):
+    """A bus whose transmit queue is full: send raises as socketcan's does, and tells the timeout."""
+
+    def __init__(self, channel, **kwargs):
+        self._node = can.Bus(interface="virtual", channel=channel)
+        self.timeouts = []
+        super().__init__(channel=channel)
+
+    def _recv_internal(self, timeout):
+        return self._node.recv(timeout=timeout), False
+
+    def send(self, msg, timeout=None):
+        self.timeouts.append(timeout)
+        raise can.CanOperationError("Transmit buffer full")
+
+    def shutdown(self):
+        self._node.shutdown()
+        super().shutdown()
+
+
+def test_sending_in_the_cycle_never_waits_and_a_full_queue_is_a_bus_error(restore_signals, tmp_path):
+    buses = []
+
+    def factory(spec):
+        buses.append(FullQueueBus(spec.channel) if not buses else can.Bus(interface="virtual",
+                                                                           channel=spec.channel))
+        return buses[-1]
+
+    r, code, _, _ = _demo_run(tmp_path, log_name=None, duration=0.5, bus_factory=factory)
+    assert code == runner.EXIT_OK
+    timeouts = buses[0].timeouts
+    # every cycle's send with timeout 0; only the fail-safe frames on the way out may wait
+    assert timeouts[:-2] and set(timeouts[:-2]) == {0.0}
+    assert timeouts[-2:] == [CONFIG.runtime.period_s] * 2
+    assert r.send_failures == len(timeouts)
+    assert any(reason.startswith("send failed: Transmit buffer full")
+               for reason in r.core.stats.bus_errors)
+    assert r.core.state == ControllerState.SAFE
+
+
+def test_handlers_and_scheduling_come_before_any_thread(monkeypatch, restore_signals, tmp_path):
+    seen = {}
+
+    def record(priority, cpus):
+        seen["threads"] = [t.name for t in threading.enumerate()]
+        seen["handler"] = signal.getsignal(signal.SIGTERM)
+        return []
+
+    monkeypatch.setattr(runner, "apply_realtime", record)
+    r, code, _, _ = _demo_run(tmp_path, duration=0.2)
+    assert code == runner.EXIT_OK
+    assert not {"can-receive", "demo-scenario"} & set(seen["threads"])
+    assert not [n for n in seen["threads"] if n.startswith("canlog")]
+    assert getattr(seen["handler"], "__self__", None) is r.stop
+
+
+def test_the_receive_thread_runs_one_below_the_loop():
+    assert scheduler.receive_priority(0) == 0
+    assert scheduler.receive_priority(50) == 49
+    assert scheduler.receive_priority(1) == 1
+
+
+def _thread_policy(priority):
+    out = {}
+
+    def body():
+        out["warning"] = scheduler.set_thread_scheduling(priority)
+        out["policy"] = os.sched_getscheduler(0)
+        out["priority"] = os.sched_getparam(0).sched_priority
+
+    thread = threading.Thread(target=body)
+    thread.start()
+    thread.join()
+    return out
+
+
+def test_a_thread_sets_its_own_scheduling():
+    granted = _thread_policy(3)
+    if granted["warning"]:
+        assert "not applied" in granted["warning"]        # no CAP_SYS_NICE here: said, not raised
+        assert granted["policy"] == os.SCHED_OTHER
+    else:
+        assert (granted["policy"], granted["priority"]) == (os.SCHED_FIFO, 3)
+    normal = _thread_policy(0)
+    assert normal["warning"] is None and normal["policy"] == os.SCHED_OTHER
+
+
+def test_lock_memory_locks_or_says_why(tmp_path):
+    """A real run with --lock-memory: the start-up report says whether mlockall succeeded."""
+    log_path = tmp_path / "run.log"
+    process = subprocess.run(
+        [sys.executable, "-m", "firmware_py", "run", "--interface", "virtual", "--channel", "x",
+         "--duration", "0.3", "--lock-memory", "--log", str(log_path), "-q"],
+        capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=os.getcwd()))
+    assert process.returncode == 0, process.stderr
+    realtime = json.loads(canlog.meta_path(log_path).read_text())["realtime"]
+    if os.geteuid() == 0:                                 # CAP_IPC_LOCK: the lock must succeed
+        assert realtime["memory_locked"] is True and "memory_lock_warning" not in realtime
+    elif not realtime["memory_locked"]:                   # RLIMIT_MEMLOCK too small: said why
+        assert "mlockall failed" in realtime["memory_lock_warning"]
+    without = subprocess.run(
+        [sys.executable, "-m", "firmware_py", "run", "--interface", "virtual", "--channel", "x",
+         "--duration", "0.1", "--log", str(tmp_path / "plain.log"), "-q"],
+        capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=os.getcwd()))
+    assert without.returncode == 0, without.stderr
+    plain = json.loads(canlog.meta_path(tmp_path / "plain.log").read_text())["realtime"]
+    assert plain["memory_locked"] is None                  # not asked for: not claimed
