@@ -27,9 +27,29 @@ DELEGATED = {
 }
 
 
+def _controller_spec(text: str) -> str:
+    from hil.harness import check_controller  # noqa: PLC0415
+    try:
+        return check_controller(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _current_list(text: str) -> tuple[float, ...]:
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give currents in A separated by commas, e.g. 0,1,2, "
+                                         "or none") from None
+
+
 def _run_parser(sub) -> None:
     p = sub.add_parser("run", help="one run: metrics.json, can.log, report.png")
-    p.add_argument("--controller", required=True, choices=CONTROLLERS)
+    p.add_argument("--controller", required=True, type=_controller_spec, metavar="CONTROLLER",
+                   help=f"{', '.join(CONTROLLERS)}, or fixed:CURRENT_A (the plant's damper held at "
+                        "that current, e.g. fixed:1.2)")
     p.add_argument("--track", required=True, help="track name (python -m plant_sim tracks)")
     p.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
     p.add_argument("--duration", type=float, default=None, help="seconds; default: the track's")
@@ -54,6 +74,9 @@ def _compare_parser(sub) -> None:
     p = sub.add_parser("compare", help="the reference's 12 cases, every controller, vs [T] tables 5-11")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, not the comparison)")
+    p.add_argument("--fixed-currents", type=_current_list, default=None, metavar="A,A,...|none",
+                   help="the fixed settings swept for the best-fixed baseline (default 0, 0.25, ... 2 A; "
+                        "none: no sweep)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: CPU count)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--config", default=None)
@@ -130,7 +153,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.verb == "compare":
         from hil.compare import run_comparison  # noqa: PLC0415
-        result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs, seed=args.seed)
+        from hil.compare import FIXED_SWEEP_A  # noqa: PLC0415
+        fixed = FIXED_SWEEP_A if args.fixed_currents is None else args.fixed_currents
+        for current in fixed:
+            try:
+                _controller_spec(f"fixed:{current:g}")
+            except argparse.ArgumentTypeError as exc:
+                print(f"error: --fixed-currents: {exc}", file=sys.stderr)
+                return 2
+        result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs, seed=args.seed,
+                                fixed_currents=fixed)
         print((args.out / "compare.md").read_text("utf-8"))
         return 0 if result["complete"] else 1
     if args.verb == "demo":

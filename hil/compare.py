@@ -3,6 +3,11 @@
 Every run is an independent ``hil.harness.run_closed_loop`` on the virtual lockstep bus, in a
 process pool (one run per worker at a time; the plant and controller of one run share a process).
 Results are collected by (case, controller), so the output does not depend on completion order.
+
+The "best fixed setting" is the plant's own semi-active damper held at a constant current
+(``fixed:CURRENT_A``, no controller), swept over the drivers' range (``FIXED_SWEEP_A``): per case
+the sweep's run with the lowest heave RMS is the ``best-fixed`` column, and a controller is worth
+what it gains over that (the passive references are other dampers).
 """
 from __future__ import annotations
 
@@ -21,6 +26,15 @@ from hil.reference import TABLE_METRICS, load_reference, reference_value
 CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra")
 REFERENCE_CONTROLLERS = ("passive", "sky-cg", "sky-ra")   # what [T] tabulates
 SEMI_ACTIVE = ("sky-cg", "sky-ra")
+# 0 ... 2 A by 0.25 A: the plant damper's whole range (plant_sim/data/damper.toml).
+FIXED_SWEEP_A = tuple(0.25 * k for k in range(9))
+BEST_FIXED = "best-fixed"
+# What "no worse" means on a natural-frequency track: the metric of the mode it excites.
+NF_TRACK_METRIC = {"nf-heave": "heave_rms", "nf-pitch": "pitch_rms", "nf-roll": "roll_rms",
+                   "nf-wheelhop": "dtl_rms_max_kN"}
+# The issue's targets against the best fixed setting, evaluated, never tuned towards.
+BEST_FIXED_HEAVE_CASES = ("iso-rough@10", "iso-smooth@15")
+BEST_FIXED_HEAVE_LIMIT = 0.90
 
 
 @dataclass(frozen=True)
@@ -146,6 +160,76 @@ def evaluate_targets(results: dict[str, dict[str, dict]]) -> list[dict]:
     return targets
 
 
+def fixed_controllers(currents) -> tuple[str, ...]:
+    from hil.harness import fixed_controller  # noqa: PLC0415
+    return tuple(fixed_controller(i) for i in currents)
+
+
+def best_fixed(runs: dict[str, dict], metric: str = "heave_rms", fixed=None) -> tuple[str, dict] | None:
+    """(spec, metrics) of the fixed setting with the lowest ``metric`` among ``runs`` (of one
+    case); None without fixed runs. Ties go to the lower current (the sweep's order)."""
+    from hil.harness import FIXED_PREFIX, fixed_current_of  # noqa: PLC0415
+    names = [k for k in runs if k.startswith(FIXED_PREFIX)] if fixed is None else [k for k in fixed if k in runs]
+    names = [k for k in names if runs[k].get(metric) is not None]
+    if not names:
+        return None
+    names.sort(key=lambda k: (runs[k][metric], fixed_current_of(k)))
+    return names[0], runs[names[0]]
+
+
+def add_best_fixed(results: dict[str, dict[str, dict]], fixed) -> None:
+    """results[case]["best-fixed"]: the metrics of the case's best fixed setting by heave RMS,
+    with ``best_fixed_controller`` naming it."""
+    for runs in results.values():
+        found = best_fixed(runs, "heave_rms", fixed)
+        if found is not None:
+            runs[BEST_FIXED] = {**found[1], "best_fixed_controller": found[0]}
+
+
+def best_fixed_targets(results: dict[str, dict[str, dict]], controller: str = "sky-ra") -> list[dict]:
+    """sky-ra against the best fixed setting: heave RMS <= 0.90 of it on iso-rough 10 and
+    iso-smooth 15 km/h; on the natural-frequency tracks no worse in the excited mode's metric
+    than the fixed setting best in that metric."""
+    out = []
+    for case in BEST_FIXED_HEAVE_CASES:
+        runs = results.get(case, {})
+        found = best_fixed(runs, "heave_rms")
+        ours = runs.get(controller, {}).get("heave_rms")
+        r = None if found is None else _ratio(ours, found[1]["heave_rms"])
+        out.append({"name": f"heave_vs_best_fixed_{case.replace('@', '_').replace('-', '_')}",
+                    "description": f"{controller} heave RMS / best fixed setting's ({found[0] if found else '–'}), {case}",
+                    "value": None if r is None else float(f"{r:.6g}"), "limit": f"<= {BEST_FIXED_HEAVE_LIMIT}",
+                    "pass": None if r is None else bool(r <= BEST_FIXED_HEAVE_LIMIT)})
+    for case, metric in NF_TRACK_METRIC.items():
+        runs = results.get(case, {})
+        found = best_fixed(runs, metric)
+        ours = runs.get(controller, {}).get(metric)
+        r = None if found is None else _ratio(ours, found[1][metric])
+        out.append({"name": f"{metric}_vs_best_fixed_{case.replace('-', '_')}",
+                    "description": f"{controller} {metric} / best fixed setting's ({found[0] if found else '–'}), {case}",
+                    "value": None if r is None else float(f"{r:.6g}"), "limit": "<= 1.0",
+                    "pass": None if r is None else bool(r <= 1.0)})
+    return out
+
+
+def best_fixed_markdown(results: dict[str, dict[str, dict]], controllers=SEMI_ACTIVE) -> str:
+    """Per case: the best fixed setting (by heave RMS), its heave RMS and each semi-active
+    controller's heave RMS as a ratio to it."""
+    head = ["case", "best fixed", "heave RMS"] + [f"{k}/best fixed" for k in controllers]
+    lines = ["### Heave RMS against the best fixed setting", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for case, runs in results.items():
+        found = best_fixed(runs, "heave_rms")
+        if found is None:
+            continue
+        name, best = found
+        cells = [case, name, _fmt(best["heave_rms"])]
+        cells += [_fmt(_ratio(runs.get(k, {}).get("heave_rms"), best["heave_rms"]), 3) for k in controllers]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------------------------
 # tables
 # --------------------------------------------------------------------------------------------
@@ -252,17 +336,17 @@ def bar_charts(results: dict[str, dict[str, dict]], out_dir: Path, controllers=C
 
 def damper_curves(config, out_dir: Path) -> str:
     """The passive dampers' force-velocity curves over the semi-active range ([T] figure 40),
-    from the plant's own damper models (so the plot is what the plant simulates)."""
-    from firmware_py.damper import DamperCharacteristic  # noqa: PLC0415
+    from the plant's own damper models (so the plot is what the plant simulates): the band is
+    the plant's semi-active damper's steady force at its lowest and highest current."""
     from plant_sim import vehicle  # noqa: PLC0415
     from plant_sim.tracks import make_track  # noqa: PLC0415
     v_ext = np.linspace(-1.0, 1.0, 401)   # damper extension velocity (rebound +)
-    semi = DamperCharacteristic.from_config(config.damper)
-    # Tension in the damper (rebound +): -damper_force, as damper_force opposes extension.
-    soft = np.array([-semi.damper_force(semi.current_min_A, x) for x in v_ext])
-    firm = np.array([-semi.damper_force(semi.current_max_A, x) for x in v_ext])
     plant = vehicle.VehiclePlant(config, make_track("bump-sym", 0), damper="passive", record_hz=0)
-    mr0 = semi.motion_ratio_nominal
+    semi = plant.plant_damper
+    # Tension in the damper (rebound +): the plant's force resists compression, so -F(-v).
+    soft = np.array([-semi.steady_force(-x, semi.current_min_A) for x in v_ext])
+    firm = np.array([-semi.steady_force(-x, semi.current_max_A) for x in v_ext])
+    mr0 = config.damper.motion_ratio
     # The passive damper's force() takes compression speed and returns the force resisting it.
     curves = {"passive": np.array([-plant.passive_damper.force(-x) for x in v_ext])}
     for name, zeta in (("passive-ride", vehicle.ZETA_PASSIVE_RIDE), ("passive-handling", vehicle.ZETA_PASSIVE_HANDLING)):
@@ -278,7 +362,12 @@ def damper_curves(config, out_dir: Path) -> str:
 def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     targets = evaluate_targets(results)
+    has_fixed = any(BEST_FIXED in runs for runs in results.values())
+    if has_fixed:
+        targets += best_fixed_targets(results)
     md, table_data = comparison_tables(results, controllers)
+    if has_fixed:
+        md += "\n" + best_fixed_markdown(results)
     charts = bar_charts(results, out_dir, controllers)
     charts.append(damper_curves(config, out_dir))
     ref = load_reference()
@@ -291,7 +380,8 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -
               "## Targets", "", targets_markdown(targets), ""]
     text = "\n".join(header) + "\n## Tables\n\n" + md
     result = {**meta, "targets": targets, "tables": table_data, "charts": charts,
-              "runs": {case: {k: results[case][k] for k in controllers if k in results[case]} for case in results},
+              "runs": {case: {k: results[case][k] for k in (*controllers, *meta.get("fixed_sweep", ()))
+                              if k in results[case]} for case in results},
               "complete": all(k in results[c] for c in results for k in controllers)}
     (out_dir / f"{meta['name']}.json").write_text(json.dumps(result, indent=1), "utf-8")
     (out_dir / f"{meta['name']}.md").write_text(text, "utf-8")
@@ -312,13 +402,22 @@ def provenance(config) -> dict:
     return {"config_sha256": config.sha256, "sources_sha256": digest.hexdigest()}
 
 
-def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1) -> dict:
+def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1,
+                   fixed_currents=FIXED_SWEEP_A) -> dict:
+    """Every case for every controller and every fixed setting of ``fixed_currents`` (empty: no
+    sweep, no best-fixed column)."""
     duration = QUICK_DURATION_S if quick else None
-    results = run_matrix(config, [c.key for c in CASES], CONTROLLERS, out_dir, duration_s=duration,
+    fixed = fixed_controllers(fixed_currents)
+    results = run_matrix(config, [c.key for c in CASES], CONTROLLERS + fixed, out_dir, duration_s=duration,
                          seed=seed, jobs=jobs, desc="compare")
+    columns = CONTROLLERS
+    if fixed:
+        add_best_fixed(results, fixed)
+        columns = CONTROLLERS + (BEST_FIXED,)
     meta = {"name": "compare", "title": "Comparison with [T] tables 5-11", "seed": seed, "quick": quick,
-            "duration_note": f"{QUICK_DURATION_S} s runs (--quick)" if quick else "each track's full duration"}
-    return _write_outputs(results, out_dir, config=config, controllers=CONTROLLERS, meta=meta)
+            "duration_note": f"{QUICK_DURATION_S} s runs (--quick)" if quick else "each track's full duration",
+            "fixed_sweep": list(fixed)}
+    return _write_outputs(results, out_dir, config=config, controllers=columns, meta=meta)
 
 
 def demo_table(results: dict[str, dict[str, dict]]) -> str:

@@ -27,6 +27,9 @@ Buses:
 
 Passive controllers (``passive``, ``passive-ride``, ``passive-handling``) run the plant's passive
 damper and no controller: the plant's sensor frames are still on the bus (and in the log).
+``fixed:CURRENT_A`` (e.g. ``fixed:1.25``) is the plant's own semi-active damper with its drivers
+holding that current at every corner, also without a controller: the "best fixed setting"
+baseline is the best of a sweep of these (``hil.compare``). Virtual bus only.
 
 Fault injection: ``tap`` (see ``hil.tap``) filters every frame on its way to the receiver, in both
 directions, in the virtual harness.
@@ -52,6 +55,7 @@ from hil.tap import TO_CONTROLLER, TO_PLANT, Tap, TapCounter
 PASSIVE_CONTROLLERS = ("passive", "passive-ride", "passive-handling")
 ACTIVE_CONTROLLERS = ("sky-cg", "sky-ra")
 CONTROLLERS = PASSIVE_CONTROLLERS + ACTIVE_CONTROLLERS
+FIXED_PREFIX = "fixed:"
 # Settling time excluded from every metric: the body settles from the static start and the
 # controller leaves INIT within a few cycles; 2 s is more than 3 time constants of the slowest
 # (0.9 Hz, zeta >= 0.2) body mode and of the ISO 2631 0.4 Hz band limit.
@@ -114,8 +118,46 @@ def _log_copy(msg: can.Message, *, is_rx: bool) -> can.Message:
                        channel=LOG_CHANNEL, is_rx=is_rx)
 
 
+def fixed_current_of(controller: str) -> float | None:
+    """The current of a ``fixed:CURRENT_A`` spec (None for any other controller); ValueError
+    with the fix for a malformed one."""
+    if not controller.startswith(FIXED_PREFIX):
+        return None
+    text = controller[len(FIXED_PREFIX):]
+    try:
+        current = float(text)
+    except ValueError:
+        raise ValueError(f"controller {controller!r}: fixed:CURRENT_A needs a current in A, e.g. fixed:1.2") from None
+    if not (current >= 0.0 and current == current and current != float("inf")):
+        raise ValueError(f"controller {controller!r}: the fixed current must be a finite number >= 0 A")
+    return current
+
+
+def fixed_controller(current_A: float) -> str:
+    """The spec of a fixed setting, written the same way for the same current."""
+    return f"{FIXED_PREFIX}{current_A:g}"
+
+
+def check_controller(controller: str) -> str:
+    """``controller`` if it is a known controller or a valid fixed:CURRENT_A spec, else ValueError
+    (also usable as an argparse ``type``)."""
+    current = fixed_current_of(controller)
+    if controller not in CONTROLLERS and current is None:
+        raise ValueError(f"unknown controller {controller!r} (known: {', '.join(CONTROLLERS)}, "
+                         f"{FIXED_PREFIX}CURRENT_A)")
+    if current is not None:
+        from plant_sim.damper import load_plant_damper  # noqa: PLC0415
+        damper = load_plant_damper()
+        if not damper.current_min_A <= current <= damper.current_max_A:
+            raise ValueError(f"controller {controller!r}: the plant's drivers hold "
+                             f"{damper.current_min_A:g} ... {damper.current_max_A:g} A")
+    return controller
+
+
 def plant_damper_for(controller: str) -> str:
-    return "semi-active" if controller in ACTIVE_CONTROLLERS else controller
+    if controller in ACTIVE_CONTROLLERS or controller.startswith(FIXED_PREFIX):
+        return "semi-active"
+    return controller
 
 
 def resolve_run(track: str, speed_kmh: float | None, duration_s: float | None, seed: int):
@@ -137,8 +179,9 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
     faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
     processes (``hil.faults.process_faults``)."""
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r} (known: {', '.join(CONTROLLERS)})")
+    check_controller(controller)
+    if fixed_current_of(controller) is not None and bus != "virtual":
+        raise ValueError(f"{controller}: a fixed setting runs on the virtual bus (--bus virtual)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
@@ -209,7 +252,7 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
     # The vehicle's mode switch requests the controller under test (SUSP_MODE_REQ every 100 ms).
     mode = ControlMode.from_cli(controller) if active else ControlMode.SAFE
     plant = VehiclePlant(config, track_obj, speed, seed, damper=plant_damper_for(controller),
-                         record_hz=RECORD_HZ, mode_request=mode)
+                         record_hz=RECORD_HZ, mode_request=mode, fixed_current_A=fixed_current_of(controller))
     trigger = None
     if active:
         core = ControllerCore(config, mode=mode)
