@@ -108,7 +108,10 @@ class SupervisionConfig:
     accel_rate_max_m_per_s3: float = spec(1.0, 1e6)
     gyro_rate_max_rad_per_s2: float = spec(0.1, 1e5)
     stuck_cycles: int = spec(2, 100_000, doc="identical raw value this long while others move")
-    stuck_motion_min: float = spec(0.0, 1e3, doc="other sensors' change (raw LSB) that counts as moving")
+    stuck_motion_min: float = spec(0.0, 1e3, doc="another strut's change (raw LSB) that witnesses a strut's motion")
+    stuck_excitation_min_mm: float = spec(0.0, 100.0, doc="strut-derived heave, pitch or roll motion (mean "
+                                          "deflection, mm) that witnesses an IMU signal's motion")
+    stuck_body_accel_min_m_per_s2: float = spec(0.0, 100.0, doc="AccelZ change that witnesses the struts' motion")
     strut_defl_limit_mm: float = spec(1.0, 204.7, doc="plausible |strut deflection|")
     accel_limit_m_per_s2: float = spec(1.0, 32.767)
     gyro_limit_rad_per_s: float = spec(0.1, 3.2767)
@@ -118,6 +121,8 @@ class SupervisionConfig:
     e2e_window_frames: int = spec(1, 1000, doc="E2E state window: last N received frames per ID")
     e2e_errors_max: int = spec(0, 1000, doc="more E2E errors than this in the window = persisting")
     overrun_safe_count: int = spec(0, 1000, doc="this many overruns within runtime.lateness_window_s -> SAFE; 0 = never")
+    bus_error_window_s: float = spec(0.01, 60.0, doc="error frames and bus errors are counted over this window")
+    bus_error_frames_max: int = spec(0, 100_000, doc="more bus errors than this within the window -> SAFE")
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_
                                SUSP_STATUS, E2EStatus, FrameEncoder, load_database,
                                received_frame_ids, sent_frame_ids)
 from firmware_py.supervision import (ACCEL_SIGNALS, DEADLINE_TOLERANCE_S, RATE_SIGNALS,
-                                     STRUT_SIGNALS, DebouncedValidity, Supervisor)
+                                     STRUT_SIGNALS, BusErrorMonitor, DebouncedValidity, Supervisor)
 from firmware_py.types import CORNERS, ControllerState, ControlMode, SupervisedInputs
 
 log = logging.getLogger("firmware_py.runtime")
@@ -208,7 +208,9 @@ class ControllerCore:
         self.last_currents_A: tuple[float, float, float, float] = (self.fail_safe_current_A,) * 4
         self.last_inputs: SupervisedInputs | None = None
         debounce = config.supervision.recovery_debounce_s
-        self._bus = DebouncedValidity(debounce)
+        sup_cfg = config.supervision
+        self.bus_errors = BusErrorMonitor(sup_cfg.bus_error_window_s, sup_cfg.bus_error_frames_max,
+                                          debounce)
         self._overrun = DebouncedValidity(debounce)
         self._kinematics = DebouncedValidity(debounce)
         self._law_health = DebouncedValidity(debounce)
@@ -218,9 +220,9 @@ class ControllerCore:
         # not be shorter than the debounce for it.
         self._safe_dwell_s = debounce
         self._safe_entered_t = -math.inf
-        self._bus_error_reason = ""
         self._law_error_text = ""
-        self._pending_bus_errors: list[tuple[float, str]] = []
+        # (time, reason, severe, error frame ID and data or None)
+        self._pending_bus_errors: list[tuple] = []
         self._overrun_times: deque = deque()
         self._overrun_count = 0
         self._lateness: deque = deque()          # (t, lateness) with decreasing lateness: window max
@@ -234,6 +236,13 @@ class ControllerCore:
         sup = self.supervisor
         self._strut_monitors = tuple(sup.signals[n] for n in STRUT_SIGNALS)
         self._imu_monitors = tuple(sup.signals[n] for n in ACCEL_SIGNALS + RATE_SIGNALS)
+        # AccelX/AccelY enter the law only through the second-order terms of the vertical
+        # projection: their fault degrades (fallback: vertical from AccelZ and the attitude).
+        self._correction_monitors = (sup.signals["AccelX"], sup.signals["AccelY"])
+        self._accel_z = sup.signals["AccelZ"]
+        self._essential_imu_monitors = tuple(m for m in self._imu_monitors
+                                             if m not in self._correction_monitors)
+        self._accel_xy_valid = False
         self._essential_frames = tuple(sup.frames[f] for f in (STRUT_POS, IMU_ACCEL, IMU_RATE))
         self._all_frames = tuple(sup.frames.values())
         self._imu_frames = (sup.frames[IMU_ACCEL], sup.frames[IMU_RATE])
@@ -267,7 +276,7 @@ class ControllerCore:
         if is_error_frame or is_remote or is_extended or frame_id not in self._received_ids:
             if is_error_frame:
                 stats.error_frames += 1
-                self.report_bus_error(timestamp, "error frame")
+                self._pending_bus_errors.append((timestamp, "", False, (frame_id, bytes(data))))
             elif is_remote:
                 stats.remote_frames += 1
             elif is_extended:
@@ -300,10 +309,12 @@ class ControllerCore:
                                               "value": raw}})
         self._last_mode_raw = raw
 
-    def report_bus_error(self, t_s: float, reason: str) -> None:
-        """Error frame, bus-off, send failure: SAFE in the next cycle, held for the debounce."""
+    def report_bus_error(self, t_s: float, reason: str, *, severe: bool = True) -> None:
+        """A failure the I/O layer saw. ``severe`` (bus-off, a failed receive, a failed send):
+        SAFE in the next cycle, held for the debounce; otherwise (a full transmit queue, say) it
+        counts towards the bus error rate like an error frame."""
         self.stats.bus_errors[reason] += 1
-        self._pending_bus_errors.append((t_s, reason))
+        self._pending_bus_errors.append((t_s, reason, severe, None))
 
     # ----------------------------------------------------------------------------------------
     # cycle
@@ -319,11 +330,9 @@ class ControllerCore:
         stats.cycles += 1
         sup = self.supervisor
         self._timing(t_s, lateness_s, overrun, missed_cycles)
-        for t_err, reason in self._pending_bus_errors:
-            self._bus.fault(max(t_err, t_s))
-            self._bus_error_reason = reason
-        self._pending_bus_errors.clear()
-        self._bus.clear()
+        if self._pending_bus_errors:
+            self._take_bus_errors(t_s)
+        self.bus_errors.update(t_s)
 
         for frame in sup.update_deadlines(t_s):
             stats.timeouts[frame.frame_id] += 1
@@ -342,10 +351,13 @@ class ControllerCore:
                               and (t_s - validity.last_fault_t)
                               >= validity.debounce_s - DEADLINE_TOLERANCE_S)
             j += 1
-        # every IMU signal received and plausible now: per frame, as its signals come together
+        # every essential IMU signal received and plausible now (AccelX/AccelY may be replaced)
         accel_frame, rate_frame = self._imu_frames
-        imu_ok_now = not (accel_frame.last_accepted_t is None or accel_frame.implausible
+        imu_ok_now = not (accel_frame.last_accepted_t is None or self._accel_z.fault is not None
                           or rate_frame.last_accepted_t is None or rate_frame.implausible)
+        x, y = self._correction_monitors
+        self._accel_xy_valid = (x.raw is not None and x.validity.valid(t_s)
+                                and y.raw is not None and y.validity.valid(t_s))
         frames_ok_now = True
         for frame in self._essential_frames:
             if frame.last_accepted_t is None or frame.lost:
@@ -357,7 +369,7 @@ class ControllerCore:
         # What the inputs say is computed once; only the law's verdicts (its health, the
         # kinematics) can change between the two decisions of this cycle.
         input_causes = self._input_causes(t_s, strut_valid)
-        corner_causes = self._corner_causes(strut_valid)
+        corner_causes = self._corner_causes(strut_valid) + self._correction_causes(t_s)
         self._decide_state(t_s, input_causes + self._law_causes(t_s),
                            corner_causes + self._kinematics_causes(t_s), strut_valid)
 
@@ -406,6 +418,21 @@ class ControllerCore:
     # ----------------------------------------------------------------------------------------
     # helpers
     # ----------------------------------------------------------------------------------------
+    def _take_bus_errors(self, t_s: float) -> None:
+        # Acted on at this cycle: a fault dated before it must not shorten its debounce.
+        monitor = self.bus_errors
+        for t_err, reason, severe, error_frame in self._pending_bus_errors:
+            t_act = max(t_err, t_s)
+            if error_frame is None:
+                monitor.report(t_act, reason, severe)
+                continue
+            reason = monitor.on_error_frame(t_act, *error_frame)
+            self.stats.bus_errors[reason] += 1
+            if reason != "error frame":
+                log.warning("%s at t=%.3f s", reason, t_err,
+                            extra={"fields": {"event": "bus_error", "t_s": t_err, "reason": reason}})
+        self._pending_bus_errors.clear()
+
     def _timing(self, t_s, lateness_s, overrun, missed_cycles) -> None:
         window = self._lateness
         while window and window[-1][1] <= lateness_s:
@@ -495,7 +522,15 @@ class ControllerCore:
             valid[j] = strut_valid[j]
         accel, rates = inputs.accel_m_per_s2, inputs.rate_rad_per_s
         a0, a1, a2, r0, r1, r2 = self._imu_monitors
-        accel[0], accel[1], accel[2] = a0.physical, a1.physical, a2.physical
+        if self._accel_xy_valid:
+            accel[0], accel[1] = a0.physical, a1.physical
+        else:
+            # The fallback: with zero horizontal components the estimator's vertical projection
+            # is cos(roll) cos(pitch) AccelZ; what the X/Y terms added is second order in the
+            # attitude (and removed by the heave high-pass where constant).
+            accel[0] = accel[1] = 0.0
+        inputs.accel_xy_valid = self._accel_xy_valid
+        accel[2] = a2.physical
         rates[0], rates[1], rates[2] = r0.physical, r1.physical, r2.physical
         return inputs
 
@@ -540,7 +575,7 @@ class ControllerCore:
             v = frame.e2e
             if not (v.ok_now and (t_s - v.last_fault_t) >= v.debounce_s - DEADLINE_TOLERANCE_S):
                 causes.append(f"{frame.name} E2E errors persisting")
-        for m in self._imu_monitors:
+        for m in self._essential_imu_monitors:
             v = m.validity
             if m.raw is not None and not (
                     v.ok_now and (t_s - v.last_fault_t) >= v.debounce_s - DEADLINE_TOLERANCE_S):
@@ -550,8 +585,8 @@ class ControllerCore:
             if len(invalid) >= 2:
                 causes.append(f"{len(invalid)} struts invalid: "
                               + ", ".join(self._signal_cause(STRUT_SIGNALS[i]) for i in invalid))
-        if not self._bus.valid(t_s):
-            causes.append(f"bus error: {self._bus_error_reason}")
+        if not self.bus_errors.valid(t_s):
+            causes.append(f"bus error: {self.bus_errors.reason}")
         if not self._overrun.valid(t_s):
             causes.append("overruns persisting")
         return causes
@@ -563,13 +598,21 @@ class ControllerCore:
 
     def _degraded_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
         """Why the controller runs DEGRADED (given no SAFE cause)."""
-        return self._corner_causes(strut_valid) + self._kinematics_causes(t_s)
+        return (self._corner_causes(strut_valid) + self._correction_causes(t_s)
+                + self._kinematics_causes(t_s))
 
     def _corner_causes(self, strut_valid: list[bool]) -> list[str]:
         if strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]:
             return []
         return [f"corner {CORNERS[i]}: {self._signal_cause(STRUT_SIGNALS[i])}"
                 for i, ok in enumerate(strut_valid) if not ok]
+
+    def _correction_causes(self, t_s: float) -> list[str]:
+        if self._accel_xy_valid:
+            return []
+        return [f"{self._signal_cause(m.name)}: vertical from AccelZ and the attitude"
+                for m in self._correction_monitors
+                if not (m.raw is not None and m.validity.valid(t_s))]
 
     def _kinematics_causes(self, t_s: float) -> list[str]:
         return [] if self._kinematics.valid(t_s) else ["kinematics outside the map"]
@@ -586,7 +629,7 @@ class ControllerCore:
         if state is _INIT:
             # Every input valid, including all four struts; kinematics outside the map is not an
             # input fault and leaves INIT for DEGRADED.
-            if not safe_causes and all(strut_valid):
+            if not safe_causes and all(strut_valid) and self._accel_xy_valid:
                 target = ControllerState.DEGRADED if degraded_causes else ControllerState.ACTIVE
                 cause = "all essential inputs valid"
                 if degraded_causes:
@@ -646,7 +689,7 @@ class ControllerCore:
                     break
         if self._overrun_times:
             flags |= _F_OVERRUN
-        if not self._bus.valid(t_s):
+        if self.bus_errors.errors_present(t_s) or not self.bus_errors.valid(t_s):
             flags |= _F_BUS_ERROR
         if not self._kinematics.ok_now:
             flags |= _F_KINEMATICS

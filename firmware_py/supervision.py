@@ -16,16 +16,36 @@ Plausibility of one signal sample (first failing check wins):
 - rate: change from the previous accepted sample of the same frame, divided by the sender time
   between the two (E2E counter difference x DBC cycle time, not the jittery reception times),
   above the physically possible rate,
-- stuck: the raw value bit-identical for ``stuck_cycles`` samples while at least one other
-  supervised signal moved by ``stuck_motion_min`` raw LSB since the run began (a vehicle at rest
-  with all sensors frozen is not a stuck sensor).
+- stuck: the raw value bit-identical for ``stuck_cycles`` samples while the motion that must
+  move it was seen since the run began. A quantised sensor whose noise is below one LSB can
+  legitimately hold one code for as long as its own axis is quiet (roll rate and lateral
+  acceleration on a straight road with the same profile left and right), so motion elsewhere is
+  no evidence; only motion in the signal's own direction is (its *witness*):
+
+  - a strut: another strut moved by ``stuck_motion_min`` raw LSB, or AccelZ by
+    ``stuck_body_accel_min_m_per_s2`` (a body accelerating vertically loads the struts: all four
+    frozen at once, a sender repeating a stale STRUT_POS, is caught by it);
+  - AccelZ: the mean strut deflection (heave) moved by ``stuck_excitation_min_mm``;
+  - AccelX, PitchRate: front mean minus rear mean deflection (pitch) moved by that much;
+  - AccelY, RollRate (and YawRate, if checked: yaw comes with roll when cornering): left mean
+    minus right mean (roll) moved by that much.
+
+  A change of the strut deflections is a change of the spring (and anti-roll bar) forces on the
+  body, so the body's acceleration in that direction must change with it; the configuration
+  argues the thresholds. A vehicle at rest with all sensors frozen is not a stuck sensor.
+
+Bus errors (``BusErrorMonitor``): error frames are counted over ``bus_error_window_s``. Isolated
+ones, normal on a vehicle bus, only raise FaultBusError for the recovery debounce; SAFE is entered
+on bus-off, on error-passive (the controller's own error counters past 127), on more than
+``bus_error_frames_max`` error frames within the window, and on the failures the I/O layer
+reports as severe (``report``).
 """
 from __future__ import annotations
 
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from firmware_py.codec import (IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ, COUNTER_MODULO,
                                E2EReceiver, E2EStatus, load_database, message_codecs,
@@ -38,9 +58,21 @@ ESSENTIAL_FRAMES = (STRUT_POS, IMU_ACCEL, IMU_RATE)
 # Floating point cycle times (k * period) minus reception times must not turn "exactly three
 # cycles" into "more than three cycles".
 DEADLINE_TOLERANCE_S = 1e-6
-# Logged samples after which every waiting run is checked and the motion log starts afresh
-# (bounds its memory whatever stuck_cycles is).
-_MOTION_LOG_MAX = 256
+
+# Witnesses of the stuck rule: the motion that must move a signal.
+WITNESS_OTHER_STRUTS, WITNESS_HEAVE, WITNESS_PITCH, WITNESS_ROLL = 0, 1, 2, 3
+SIGNAL_WITNESS = {"StrutDefl_FL": WITNESS_OTHER_STRUTS, "StrutDefl_FR": WITNESS_OTHER_STRUTS,
+                  "StrutDefl_RL": WITNESS_OTHER_STRUTS, "StrutDefl_RR": WITNESS_OTHER_STRUTS,
+                  "AccelZ": WITNESS_HEAVE, "AccelX": WITNESS_PITCH, "PitchRate": WITNESS_PITCH,
+                  "AccelY": WITNESS_ROLL, "RollRate": WITNESS_ROLL, "YawRate": WITNESS_ROLL}
+
+# SocketCAN error frames (linux/can/error.h): error class bits in the CAN ID, details in the data.
+CAN_ERR_CRTL = 0x004            # controller problems, data[1]
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100       # controller restarted (after bus-off)
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40      # recovered to error active
 
 
 class PlausibilityFault(enum.Enum):
@@ -102,9 +134,12 @@ class SignalMonitor:
     last_plausible: float = 0.0
     fault: PlausibilityFault | None = None
     same_count: int = 0
-    run_reference: list = field(default_factory=list)   # all raws when the current run began
-    checked_upto: int = 0      # motion-log position from which the current run is not checked
-    others_moved: bool = False
+    witness: int = WITNESS_OTHER_STRUTS
+    # The witness when the current run began: the four strut raws and AccelZ's (a strut; the
+    # latter None until the first IMU_ACCEL), the witness sum (an IMU signal; None until the
+    # first STRUT_POS)
+    run_reference: object = None
+    others_moved: bool = False  # the witness moved during the current run
     field_index: int = 0       # position in the frame's decoded raw tuple (DBC signal order)
     saturation_low: int = 0    # raw <= this, or >= saturation_high: saturated (margin included)
     saturation_high: int = 0
@@ -133,6 +168,85 @@ class FrameMonitor:
     @property
     def available(self) -> bool:
         return self.last_accepted_t is not None
+
+
+class BusErrorMonitor:
+    """Error frames and I/O failures, in proportion: which of them make the bus unusable.
+
+    ``on_error_frame`` classifies a SocketCAN error frame by its error class bits;
+    ``report`` takes what the I/O layer saw (send or receive failure, bus state). Times are the
+    cycle times at which the controller acts on them; ``update(t)`` once per cycle.
+    """
+
+    __slots__ = ("window_s", "frames_max", "severe", "rate", "passive", "events", "reason",
+                 "debounce_s", "last_error_t")
+
+    def __init__(self, window_s: float, frames_max: int, debounce_s: float):
+        self.window_s = window_s
+        self.frames_max = frames_max
+        self.severe = DebouncedValidity(debounce_s)    # bus-off, error-passive, severe failures
+        self.rate = DebouncedValidity(debounce_s)      # too many errors within the window
+        self.passive = False
+        self.events: deque = deque()                   # times of the errors within the window
+        self.reason = ""
+        self.debounce_s = debounce_s
+        self.last_error_t = -math.inf
+
+    @staticmethod
+    def classify(can_id: int, data) -> tuple[str, bool, bool]:
+        """(reason, severe, recovered) of an error frame."""
+        controller = data[1] if (can_id & CAN_ERR_CRTL) and len(data) > 1 else 0
+        if can_id & CAN_ERR_BUSOFF:
+            return "error frame (bus-off)", True, False
+        if controller & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+            return "error frame (error-passive)", True, False
+        recovered = bool(can_id & CAN_ERR_RESTARTED or controller & CAN_ERR_CRTL_ACTIVE)
+        return ("error frame (recovered)" if recovered else "error frame"), False, recovered
+
+    def on_error_frame(self, t_s: float, can_id: int, data) -> str:
+        reason, severe, recovered = self.classify(can_id, data)
+        if recovered:
+            # The controller says it is error-active again; what it suffered still debounces.
+            self.passive = False
+            return reason
+        if reason.endswith("(error-passive)"):
+            self.passive = True
+        self.report(t_s, reason, severe)
+        return reason
+
+    def report(self, t_s: float, reason: str, severe: bool) -> None:
+        self.last_error_t = max(self.last_error_t, t_s)
+        if not severe:
+            # a severe one is SAFE by itself: counted in the rate as well, it would hold SAFE
+            # for a window longer than its own debounce
+            self.events.append(t_s)
+        if severe or self.passive:
+            # While error-passive, every further error keeps it: a controller whose counters
+            # are past 127 is back to error-active only after error-free traffic (or says so).
+            self.severe.fault(t_s)
+        self.reason = reason
+
+    def update(self, t_s: float) -> None:
+        events = self.events
+        horizon = t_s - self.window_s
+        while events and events[0] <= horizon:
+            events.popleft()
+        if len(events) > self.frames_max:
+            self.rate.fault(t_s)
+            self.reason = f"{len(events)} bus errors within {self.window_s:g} s"
+        else:
+            self.rate.clear()
+        self.severe.clear()
+        if self.passive and self.severe.valid(t_s):
+            self.passive = False      # error-free for the debounce: error-active again
+
+    def valid(self, t_s: float) -> bool:
+        """False while the bus is not to be trusted (a SAFE cause)."""
+        return self.severe.valid(t_s) and self.rate.valid(t_s)
+
+    def errors_present(self, t_s: float) -> bool:
+        """An error within the recovery debounce (FaultBusError), SAFE or not."""
+        return t_s - self.last_error_t < self.debounce_s - DEADLINE_TOLERANCE_S
 
 
 class Supervisor:
@@ -186,6 +300,7 @@ class Supervisor:
                     raw_min=raw_min, raw_max=raw_max,
                     limit=limit, rate_max=rate_max,
                     stuck_checked=sig.name in sup.stuck_signals,
+                    witness=SIGNAL_WITNESS[sig.name],
                     validity=DebouncedValidity(sup.recovery_debounce_s),
                     field_index=field_index,
                     saturation_low=raw_min + sup.saturation_margin_lsb,
@@ -200,13 +315,19 @@ class Supervisor:
                              m.saturation_high, m.limit, m.rate_max) for m in monitors)
             for frame_id, monitors in self._by_frame.items()}
         self._stuck_checked = [m for m in self.signals.values() if m.stuck_checked]
-        # Every frame that changed a raw since the log was last cleared: (fields, raws), where
-        # fields are the (field index, index in raw, monitor) of the frame's supervised signals.
-        # A run is checked against it only when it is long enough to be judged stuck.
-        self._motion_log: list[tuple] = []
-        self._motion_log_base = 0      # log position of _motion_log[0]
-        self._motion_fields = {frame_id: tuple((m.field_index, m.index, m) for m in monitors)
-                               for frame_id, monitors in self._by_frame.items()}
+        self._strut_monitors = tuple(self.signals[n] for n in STRUT_SIGNALS)
+        # _observe_witnesses takes a strut's own position among the four from its index
+        assert [m.index for m in self._strut_monitors] == [0, 1, 2, 3]
+        # Witness thresholds on integer sums of strut raws: heave = sum of the four (mean x 4),
+        # pitch = front pair - rear pair and roll = left pair - right pair (mean difference x 2).
+        strut_scale = self._strut_monitors[0].scale
+        excitation = sup.stuck_excitation_min_mm / strut_scale
+        self.witness_min_raw = (float(sup.stuck_motion_min), 4.0 * excitation, 2.0 * excitation,
+                                2.0 * excitation)
+        self._accel_z = self.signals["AccelZ"]
+        self.body_accel_min_raw = sup.stuck_body_accel_min_m_per_s2 / self._accel_z.scale
+        self._stuck_struts = [m for m in self._stuck_checked if m.witness == WITNESS_OTHER_STRUTS]
+        self.witness_raw: list[int | None] = [None, None, None, None]   # latest sums by witness
         # Whether the latest sensor frame's samples had any plausibility fault.
         self.sample_faults = False
         self.raw: list[int | None] = [None] * len(self.signals)
@@ -217,7 +338,6 @@ class Supervisor:
         self.plausibility_counts: dict[tuple[str, str], int] = {}
         self._e2e_errors_max = sup.e2e_errors_max
         self._stuck_cycles = sup.stuck_cycles
-        self._stuck_motion_min = sup.stuck_motion_min
 
     # ----------------------------------------------------------------------------------------
     # reception
@@ -317,34 +437,18 @@ class Supervisor:
                     m.last_plausible = physical
                     continue
             unsettled.append(m)
-        # A frame whose raws all repeat cannot complete anybody's motion, so it is not logged:
-        # a signal still waiting for motion began its run either after this frame's previous
-        # sample (its snapshot holds these very raws) or before it (and that sample, with these
-        # raws, is in the log already).
         if any_changed:
-            log = self._motion_log
-            log.append((self._motion_fields[frame_id], raws))
-            # A run that begins now is checked from the next logged sample on; the runs of this
-            # frame's unchanged signals go on and see this one.
-            after = self._motion_log_base + len(log)
-            snapshot = None
             for m in monitors:
-                if m.changed:
-                    if snapshot is None:
-                        snapshot = list(all_raws)   # shared by this frame's new runs: only read
-                    m.run_reference = snapshot
-                    m.checked_upto = after
-                    m.others_moved = False
-            if len(log) >= _MOTION_LOG_MAX:
-                for w in self._stuck_checked:
-                    if w.raw is not None and not w.others_moved:
-                        self._others_moved(w)
-                self._motion_log_base += len(log)
-                log.clear()
+                if m.changed and m.stuck_checked:
+                    self._begin_run(m)
+        if frame_id == STRUT_POS:
+            self._observe_witnesses()
+        elif frame_id == IMU_ACCEL and self._stuck_struts:
+            self._observe_body_accel()
         for m in unsettled:
             fault = m.fault
             if fault is None:
-                if m.stuck_checked and (m.others_moved or self._others_moved(m)):
+                if m.stuck_checked and m.others_moved:
                     fault = m.fault = _STUCK
                     faulted = True
                 else:
@@ -357,26 +461,49 @@ class Supervisor:
             counts[key] = counts.get(key, 0) + 1
         self.sample_faults = faulted
 
-    def _others_moved(self, s: SignalMonitor) -> bool:
-        """Whether a logged sample since ``s``'s run began has a signal other than ``s`` that
-        moved ``stuck_motion_min`` raw LSB from the run's snapshot; remembered per run."""
-        log = self._motion_log
-        base = self._motion_log_base
-        ref = s.run_reference
-        motion_min = self._stuck_motion_min
-        for position in range(s.checked_upto - base, len(log)):
-            fields, raws = log[position]
-            for field_index, index, m in fields:
-                if m is not s:
-                    before = ref[index]
-                    if before is not None:
-                        moved = raws[field_index] - before
-                        if moved >= motion_min or -moved >= motion_min:
-                            s.others_moved = True
-                            s.checked_upto = base + position + 1
-                            return True
-        s.checked_upto = base + len(log)
-        return False
+    def _begin_run(self, m: SignalMonitor) -> None:
+        m.others_moved = False
+        if m.witness == WITNESS_OTHER_STRUTS:
+            m.run_reference = [s.raw for s in self._strut_monitors] + [self._accel_z.raw]
+        else:
+            m.run_reference = self.witness_raw[m.witness]
+
+    def _observe_witnesses(self) -> None:
+        """After a STRUT_POS sample: the witness sums, and which runs they moved."""
+        s0, s1, s2, s3 = (m.raw for m in self._strut_monitors)
+        sums = self.witness_raw
+        sums[WITNESS_HEAVE] = s0 + s1 + s2 + s3
+        sums[WITNESS_PITCH] = s0 + s1 - s2 - s3
+        sums[WITNESS_ROLL] = s0 + s2 - s1 - s3
+        struts = (s0, s1, s2, s3)
+        minimum = self.witness_min_raw
+        for m in self._stuck_checked:
+            if m.others_moved or m.raw is None:
+                continue
+            witness, ref = m.witness, m.run_reference
+            if witness == WITNESS_OTHER_STRUTS:
+                own = m.index
+                for j in range(4):
+                    if j != own and abs(struts[j] - ref[j]) >= minimum[0]:
+                        m.others_moved = True
+                        break
+            elif ref is None:
+                m.run_reference = sums[witness]
+            elif abs(sums[witness] - ref) >= minimum[witness]:
+                m.others_moved = True
+
+    def _observe_body_accel(self) -> None:
+        """After an IMU_ACCEL sample: which strut runs AccelZ moved."""
+        z = self._accel_z.raw
+        minimum = self.body_accel_min_raw
+        for m in self._stuck_struts:
+            if m.others_moved or m.raw is None:
+                continue
+            ref = m.run_reference
+            if ref[4] is None:
+                ref[4] = z
+            elif abs(z - ref[4]) >= minimum:
+                m.others_moved = True
 
     # ----------------------------------------------------------------------------------------
     # per cycle

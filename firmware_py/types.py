@@ -44,10 +44,13 @@ class SupervisedInputs:
     Values are SI (strut deflection in m, compression positive; specific force in m/s² at the
     IMU, body axes, gravity included; body rates in rad/s). ``strut_valid[i]`` is False for a
     corner whose strut signal is implausible; the runtime only calls the control law while the
-    IMU and at least three struts are valid.
+    IMU and at least three struts are valid. ``accel_xy_valid`` is False while AccelX or AccelY
+    is faulted: both are then 0.0, so that the vertical projection of the specific force uses
+    AccelZ and the attitude only (the runtime runs DEGRADED).
     """
     t_s: float
     strut_defl_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     strut_valid: list[bool] = field(default_factory=lambda: [True, True, True, True])
     accel_m_per_s2: list[float] = field(default_factory=lambda: [0.0, 0.0, 9.81])
     rate_rad_per_s: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_xy_valid: bool = True

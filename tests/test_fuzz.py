@@ -174,7 +174,8 @@ class OutputChecker:
     - State changes from the previous cycle's State only along the transition table, SAFE is
       left no earlier than the recovery debounce after the cycle that entered it;
     - outside ACTIVE/DEGRADED, and with ActiveMode SAFE, all four currents are fail-safe;
-    - a frame timeout or a bus error is a SAFE cause (the state stays INIT if never left);
+    - a frame timeout is a SAFE cause (the state stays INIT if never left); a bus error may be
+      an isolated error frame, reported while the controller runs (supervision.BusErrorMonitor);
     - kinematics outside the map is reported only by a running law: DEGRADED, or SAFE.
     """
 
@@ -208,7 +209,7 @@ class OutputChecker:
         if (state is not A and state is not D) or mode == int(ControlMode.SAFE):
             for c in currents:
                 assert abs(c - FAIL_SAFE_A) <= 1e-3, (state, mode, currents)
-        if status["FaultStrutTimeout"] or status["FaultImuTimeout"] or status["FaultBusError"]:
+        if status["FaultStrutTimeout"] or status["FaultImuTimeout"]:
             assert state is S or state is I, status
         if status["FaultKinematics"]:
             assert state is D or state is S, status

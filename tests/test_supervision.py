@@ -133,6 +133,56 @@ def test_imu_out_of_range_goes_safe():
     assert "AccelZ range" in transitions_to(core, S.SAFE)[0].cause
 
 
+class _RecordingLaw(ScriptedLaw):
+    """ScriptedLaw that also keeps the specific force and its flag it was given."""
+
+    def __init__(self, current_A=1.9):
+        super().__init__(current_A)
+        self.accel = []
+
+    def step(self, inputs, mode):
+        self.accel.append((list(inputs.accel_m_per_s2), inputs.accel_xy_valid))
+        return super().step(inputs, mode)
+
+
+@pytest.mark.parametrize("signal, value", [("AccelX", 32.5), ("AccelY", -32.5)])
+def test_horizontal_accel_fault_degrades_with_the_vertical_fallback(signal, value):
+    law = _RecordingLaw(current_A=1.9)
+    cfg, core, trig, stream = setup(law)
+    run_cycles(trig, stream, 0, 30)
+    healthy = law.accel[-1]
+    assert healthy[1] and healthy[0][0] != 0.0
+    stream.override = {signal: value}
+    res = run_cycles(trig, stream, 30, 40)
+    assert core.state == S.DEGRADED
+    cause = transitions_to(core, S.DEGRADED)[0].cause
+    assert f"{signal} range" in cause and "vertical from AccelZ" in cause
+    _, status = status_of(res[-1][1])
+    assert status["State"] == S.DEGRADED and status["FaultRange"] == 1
+    # the law keeps running, on zero horizontal components flagged invalid, AccelZ as measured
+    assert currents(res[-1][1]) == [pytest.approx(1.9)] * 4
+    accel, xy_valid = law.accel[-1]
+    assert not xy_valid and accel[0] == accel[1] == 0.0
+    assert accel[2] == pytest.approx(core.supervisor.signals["AccelZ"].physical) and accel[2] > 9.0
+    # valid again for the debounce: ACTIVE, real components back
+    stream.override = {}
+    run_cycles(trig, stream, 40, 100)
+    assert core.state == S.ACTIVE and law.accel[-1][1] and law.accel[-1][0][0] != 0.0
+    back = core.transitions[-1].t_s - transitions_to(core, S.DEGRADED)[0].t_s
+    assert back >= cfg.supervision.recovery_debounce_s - EPS
+
+
+def test_horizontal_accel_invalid_from_the_start_holds_init():
+    law = _RecordingLaw()
+    _, core, trig, stream = setup(law)
+    stream.override = {"AccelY": 32.5}
+    run_cycles(trig, stream, 0, 30)
+    assert core.state == S.INIT             # INIT until every input is valid (CAN_MATRIX.md)
+    stream.override = {}
+    run_cycles(trig, stream, 30, 100)
+    assert core.state == S.ACTIVE
+
+
 def test_saturation_is_its_own_kind():
     # With the plausible limit at the DBC limit, only the saturation check can catch 204.7 mm.
     _, core, trig, stream = setup(strut_defl_limit_mm=204.7)
@@ -168,12 +218,13 @@ def test_rate_of_change_beyond_physical_is_implausible():
 def test_stuck_value_while_others_move_and_not_when_all_rest():
     _, core, trig, stream = setup(stuck_cycles=20)
     run_cycles(trig, stream, 0, 30)
-    stream.override = {"PitchRate": 0.0123}
+    # the stream rolls the struts by several mm: RollRate's witness moves
+    stream.override = {"RollRate": 0.0123}
     res = run_cycles(trig, stream, 30, 48)
     assert set(states(res)) == {S.ACTIVE}          # 18 identical samples: not yet
     run_cycles(trig, stream, 48, 52)
-    assert core.state == S.SAFE                     # an IMU signal: essential
-    assert core.stats.plausibility_by_signal[("PitchRate", "stuck")] >= 1
+    assert core.state == S.SAFE                     # a body rate: essential
+    assert core.stats.plausibility_by_signal[("RollRate", "stuck")] >= 1
     # Everything frozen (vehicle at rest, noise-free): no sensor is singled out as stuck.
     _, core2, trig2, stream2 = setup(stuck_cycles=20)
     frozen = stream2.signals(0)
@@ -273,18 +324,111 @@ def test_unknown_extended_remote_ids_are_counted_never_decoded():
     assert st.e2e[STRUT_POS].wrong_crc == 0
 
 
-def test_error_frame_raises_bus_error_safe_then_recovers():
+# SocketCAN error frames (linux/can/error.h): the error class in the ID, details in the data
+CAN_ERR_CRTL, CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_RESTARTED = 0x004, 0x040, 0x008, 0x100
+CRTL_RX_PASSIVE, CRTL_TX_PASSIVE, CRTL_ACTIVE, CRTL_RX_WARNING = 0x10, 0x20, 0x40, 0x04
+
+
+def _error_frame(trig, t, can_id=CAN_ERR_PROT, controller=0):
+    trig.feed(can_id, bytes([0, controller, 0, 0, 0, 0, 0, 0]), t, is_error_frame=True)
+
+
+def test_isolated_error_frames_are_reported_not_safe():
     cfg, core, trig, stream = setup()
     run_cycles(trig, stream, 0, 20)
-    trig.feed(0, b"", 0.2055, is_error_frame=True)
-    res = run_cycles(trig, stream, 21, 23)
+    # one error frame every 200 ms for 2 s: 5 within any 1 s window, fewer than the 10 allowed
+    res = []
+    for j in range(10):
+        k0 = 20 + 20 * j
+        _error_frame(trig, k0 * PERIOD_S + 0.0055)
+        res += run_cycles(trig, stream, k0, k0 + 20)
+    assert set(states(res)) == {S.ACTIVE}
+    assert core.stats.error_frames == 10
+    assert all(status_of(f)[1]["FaultBusError"] == 1 for _, f in res[5:])
+    # the flag clears a debounce after the last one
+    res = run_cycles(trig, stream, 220, 340)
+    assert status_of(res[-1][1])[1]["FaultBusError"] == 0
+    assert core.state == S.ACTIVE and not transitions_to(core, S.SAFE)
+
+
+def test_persistent_error_rate_goes_safe_then_recovers():
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    limit = cfg.supervision.bus_error_frames_max
+    res = []
+    for j in range(limit + 1):                        # one per cycle: 11 within 110 ms
+        _error_frame(trig, (20 + j) * PERIOD_S + 0.0055)
+        res += run_cycles(trig, stream, 20 + j, 21 + j)
+    assert states(res)[limit - 1] == S.ACTIVE       # 10 within the window: still tolerated
     assert core.state == S.SAFE
-    assert status_of(res[0][1])[1]["FaultBusError"] == 1
-    assert core.stats.error_frames == 1
-    run_cycles(trig, stream, 23, 100)
+    assert "bus errors within" in transitions_to(core, S.SAFE)[0].cause
+    run_cycles(trig, stream, 21 + limit, 300)
+    assert core.state == S.ACTIVE
+    # held until the rate fell (the window) and then for the debounce
+    back = core.transitions[-1].t_s - transitions_to(core, S.SAFE)[0].t_s
+    window, debounce = cfg.supervision.bus_error_window_s, cfg.supervision.recovery_debounce_s
+    assert window - 0.2 <= back - debounce <= window + PERIOD_S
+
+
+@pytest.mark.parametrize("can_id, controller, reason", [
+    (CAN_ERR_BUSOFF, 0, "bus-off"),
+    (CAN_ERR_CRTL, CRTL_RX_PASSIVE, "error-passive"),
+    (CAN_ERR_CRTL, CRTL_TX_PASSIVE, "error-passive")])
+def test_bus_off_and_error_passive_go_safe_at_once(can_id, controller, reason):
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    _error_frame(trig, 0.2055, can_id, controller)
+    res = run_cycles(trig, stream, 20, 22)
+    assert core.state == S.SAFE and reason in core.transitions[-1].cause
+    assert status_of(res[-1][1])[1]["FaultBusError"] == 1
+    run_cycles(trig, stream, 22, 100)
     assert core.state == S.ACTIVE
     dt = core.transitions[-1].t_s - transitions_to(core, S.SAFE)[0].t_s
     assert cfg.supervision.recovery_debounce_s - EPS <= dt < cfg.supervision.recovery_debounce_s + PERIOD_S
+    assert core.stats.bus_errors[f"error frame ({reason})"] == 1
+
+
+def test_error_passive_lasts_while_errors_continue_and_ends_on_recovery():
+    cfg, core, trig, stream = setup()
+    debounce = cfg.supervision.recovery_debounce_s
+    run_cycles(trig, stream, 0, 20)
+    _error_frame(trig, 0.2055, CAN_ERR_CRTL, CRTL_RX_PASSIVE)
+    # isolated error frames while error-passive keep it SAFE (each one 0.4 s after the last)
+    for j in range(1, 4):
+        k0 = 20 + 40 * j
+        run_cycles(trig, stream, k0 - 40, k0)
+        _error_frame(trig, k0 * PERIOD_S + 0.0055)
+    run_cycles(trig, stream, 140, 141)
+    assert core.state == S.SAFE and len(transitions_to(core, S.SAFE)) == 1
+    # the controller reports error-active again: SAFE ends a debounce after the last error
+    _error_frame(trig, 1.4055, CAN_ERR_CRTL, CRTL_ACTIVE)
+    run_cycles(trig, stream, 141, 250)
+    assert core.state == S.ACTIVE
+    assert core.transitions[-1].t_s == pytest.approx(1.41 + debounce, abs=PERIOD_S + EPS)
+    assert not core.bus_errors.passive
+    # after recovery, isolated errors are isolated again
+    _error_frame(trig, 2.5055)
+    run_cycles(trig, stream, 250, 260)
+    assert core.state == S.ACTIVE
+
+
+def test_error_passive_without_a_recovery_frame_ends_after_error_free_debounce():
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    _error_frame(trig, 0.2055, CAN_ERR_CRTL, CRTL_RX_PASSIVE | CRTL_RX_WARNING)
+    run_cycles(trig, stream, 20, 100)
+    assert core.state == S.ACTIVE and not core.bus_errors.passive
+
+
+def test_io_failures_severe_or_counted():
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    core.report_bus_error(0.2, "send failed: queue full", severe=False)
+    run_cycles(trig, stream, 20, 22)
+    assert core.state == S.ACTIVE and core.faults & Fault.BUS_ERROR
+    core.report_bus_error(0.22, "receive failed: gone")
+    run_cycles(trig, stream, 22, 24)
+    assert core.state == S.SAFE and "receive failed" in core.transitions[-1].cause
 
 
 def test_mode_request_switches_next_cycle_invalid_and_lost_keep_mode():
@@ -455,58 +599,95 @@ from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from firmware_py.codec import E2E_SIGNALS, FrameEncoder, load_database  # noqa: E402
-from firmware_py import supervision  # noqa: E402
 from firmware_py.supervision import PlausibilityFault, Supervisor  # noqa: E402
 
 _SENSOR_FRAMES = (STRUT_POS, IMU_ACCEL, IMU_RATE)
 
 
 class _StuckModel:
-    """Per signal: its run (identical raws), the raws of every signal when the run began, and
-    whether another signal moved by ``motion_min`` raw LSB from those since; checked after every
-    frame that changed anything, against that frame's signals."""
+    """Per signal: its run (identical raws) and whether its witness moved since the run began
+    (supervision.py): a strut, when another strut moved by ``motion_min`` raw LSB from the strut
+    raws at the run's start; an IMU signal, when the strut sum of its direction (heave: all four;
+    pitch: front pair - rear pair; roll: left pair - right pair) moved by the excitation
+    threshold from its value at the run's start (or at the first STRUT_POS after it)."""
 
-    def __init__(self, names, checked, stuck_cycles, motion_min):
+    STRUTS = ("StrutDefl_FL", "StrutDefl_FR", "StrutDefl_RL", "StrutDefl_RR")
+    DIRECTION = {"AccelZ": "heave", "AccelX": "pitch", "PitchRate": "pitch", "AccelY": "roll",
+                 "RollRate": "roll", "YawRate": "roll"}
+
+    def __init__(self, names, checked, stuck_cycles, motion_min, excitation_raw, body_accel_raw):
         self.checked, self.stuck_cycles, self.motion_min = checked, stuck_cycles, motion_min
+        self.body_accel = body_accel_raw
+        # thresholds on the sums: the mean moves by E mm = sum / 4 (heave), pair difference / 2
+        self.excitation = {"heave": 4 * excitation_raw, "pitch": 2 * excitation_raw,
+                           "roll": 2 * excitation_raw}
         self.raw = dict.fromkeys(names)
         self.run = dict.fromkeys(names, 0)
         self.start = {}
         self.moved = dict.fromkeys(names, False)
 
+    def _sums(self):
+        fl, fr, rl, rr = (self.raw[n] for n in self.STRUTS)
+        if fl is None:
+            return None
+        return {"heave": fl + fr + rl + rr, "pitch": fl + fr - rl - rr, "roll": fl + rl - fr - rr}
+
     def frame(self, raws: dict) -> set:
         changed = {n for n, r in raws.items() if r != self.raw[n]}
         self.raw.update(raws)
+        sums = self._sums()
         for n in raws:
             if n in changed:
-                self.run[n], self.start[n], self.moved[n] = 1, dict(self.raw), False
+                self.run[n], self.moved[n] = 1, False
+                self.start[n] = ([self.raw[s] for s in self.STRUTS] + [self.raw["AccelZ"]]
+                                 if n in self.STRUTS
+                                 else (sums[self.DIRECTION[n]] if sums else None))
             else:
                 self.run[n] += 1
-        if changed:
+        if "StrutDefl_FL" in raws:
             for s in self.checked:
-                if self.raw[s] is None or s in changed:
+                if self.raw[s] is None or self.moved[s]:
                     continue
-                if any(m != s and self.start[s][m] is not None
-                       and abs(r - self.start[s][m]) >= self.motion_min for m, r in raws.items()):
-                    self.moved[s] = True
+                if s in self.STRUTS:
+                    self.moved[s] = any(
+                        o != s and abs(self.raw[o] - self.start[s][i]) >= self.motion_min
+                        for i, o in enumerate(self.STRUTS))
+                elif self.start[s] is None:
+                    self.start[s] = sums[self.DIRECTION[s]]
+                else:
+                    direction = self.DIRECTION[s]
+                    self.moved[s] = abs(sums[direction] - self.start[s]) >= self.excitation[direction]
+        if "AccelZ" in raws:
+            for s in self.STRUTS:
+                if s not in self.checked or self.raw[s] is None or self.moved[s]:
+                    continue
+                if self.start[s][4] is None:
+                    self.start[s][4] = self.raw["AccelZ"]
+                else:
+                    self.moved[s] = abs(self.raw["AccelZ"] - self.start[s][4]) >= self.body_accel
         return {n for n in raws if n in self.checked and self.run[n] >= self.stuck_cycles
                 and self.moved[n]}
 
 
 @settings(max_examples=150, deadline=None)
 @given(data=st.data(), stuck_cycles=st.sampled_from([2, 3, 5, 40]),
-       motion_min=st.sampled_from([1.0, 2.0, 3.0]))
-def test_stuck_detection_equals_its_definition(data, stuck_cycles, motion_min):
+       motion_min=st.sampled_from([1.0, 2.0, 3.0]),
+       excitation_mm=st.sampled_from([0.1, 0.2, 0.3]), body_accel=st.sampled_from([0.002, 0.004]))
+def test_stuck_detection_equals_its_definition(data, stuck_cycles, motion_min, excitation_mm,
+                                               body_accel):
     """Random frame orders (frames missing, repeated, in any order) with raws drawn from a few
-    values around mid-range, some signals frozen, so runs, restarts, long waits (more samples
-    than a pending group holds before it is worked out), small and large moves all happen: the
-    supervisor's STUCK verdicts are the model's, sample by sample."""
-    checked = ("StrutDefl_FL", "StrutDefl_RR", "AccelZ", "RollRate", "PitchRate")
+    values around mid-range, some signals frozen, so runs, restarts, long waits, small and large
+    moves of every witness all happen: the supervisor's STUCK verdicts are the model's, sample
+    by sample."""
+    checked = ("StrutDefl_FL", "StrutDefl_RR", "AccelZ", "AccelY", "RollRate", "PitchRate")
     cfg = make_config(stuck_cycles=stuck_cycles, stuck_motion_min=motion_min,
-                      stuck_signals=list(checked))
+                      stuck_excitation_min_mm=excitation_mm,
+                      stuck_body_accel_min_m_per_s2=body_accel, stuck_signals=list(checked))
     sup = Supervisor(cfg)
     db = load_database()
     encoder = FrameEncoder(db)
-    model = _StuckModel(list(sup.signals), set(checked), stuck_cycles, motion_min)
+    model = _StuckModel(list(sup.signals), set(checked), stuck_cycles, motion_min,
+                        excitation_mm / 0.1, body_accel / 0.001)
     # each signal moves until its own frame index, then holds its value
     freeze_at = {name: data.draw(st.one_of(st.none(), st.integers(0, 160)), label=f"freeze {name}")
                  for name in sorted(sup.signals)}
@@ -537,35 +718,37 @@ def _send_raws(sup, encoder, msg, raws: dict, k: int) -> set:
     return {m.name for m in monitors if m.fault is PlausibilityFault.STUCK}
 
 
-@pytest.mark.parametrize("log_max", [None, 8])
-def test_stuck_motion_early_in_a_long_run_still_counts(monkeypatch, log_max):
-    """The body rates frozen from their first frame on; the accelerations move once by 3 LSB,
-    then only wiggle by 1 LSB (changes, no motion) for longer than a pending group holds
-    samples, then rest: the rates' runs saw another signal move, so they are stuck once long
-    enough, as the model says. (The struts' runs began before any acceleration was received, so
-    for them nothing moved.) With a short motion log, the runs are checked each time it is
-    cleared, and the early move must still count."""
-    if log_max is not None:
-        monkeypatch.setattr(supervision, "_MOTION_LOG_MAX", log_max)
-    cfg = make_config(stuck_cycles=40, stuck_motion_min=2.0)
+def test_stuck_needs_the_signals_own_witness():
+    """The body rates frozen from their first frame on, the accelerations moving: motion of
+    other IMU signals is no evidence. Only when the struts roll (left - right) by the threshold
+    is RollRate stuck; PitchRate, whose pitch witness stays still, is not."""
+    cfg = make_config(stuck_cycles=40, stuck_motion_min=2.0, stuck_excitation_min_mm=1.0)
     sup = Supervisor(cfg)
     db = load_database()
     encoder = FrameEncoder(db)
-    model = _StuckModel(list(sup.signals), set(cfg.supervision.stuck_signals), 40, 2.0)
+    model = _StuckModel(list(sup.signals), set(cfg.supervision.stuck_signals), 40, 2.0, 10.0,
+                        cfg.supervision.stuck_body_accel_min_m_per_s2 / 0.001)
     mid = {name: (m.raw_min + m.raw_max) // 2 for name, m in sup.signals.items()}
     k = 0
-    stuck_seen = set()
-    for round_ in range(70):
+    stuck_seen, first_stuck_round = set(), {}
+    for round_ in range(120):
         for frame_id in _SENSOR_FRAMES:
             msg = db.get_message_by_frame_id(frame_id)
             raws = {}
             for m in sup.monitors_of(frame_id):
                 raw = mid[m.name]
-                if frame_id == IMU_ACCEL and 1 <= round_ < 50:
-                    raw += 3 if round_ == 1 else round_ % 2     # one move, then wiggles
+                if frame_id == IMU_ACCEL:
+                    raw += 5 * (round_ % 7)                     # plenty of IMU motion
+                if frame_id == STRUT_POS and round_ >= 60:
+                    # heave and roll in the struts: left up 6 LSB, right down 6 (roll sum 24
+                    # >= 2 x 10), front and rear alike (no pitch)
+                    raw += (6 if m.name in ("StrutDefl_FL", "StrutDefl_RL") else -6) * (round_ % 2)
                 raws[m.name] = raw
             got = _send_raws(sup, encoder, msg, raws, k)
             assert got == model.frame(raws), (k, got)
+            for name in got:
+                first_stuck_round.setdefault(name, round_)
             stuck_seen |= got
             k += 1
-    assert stuck_seen == {"RollRate", "PitchRate"}
+    assert stuck_seen == {"RollRate"}
+    assert first_stuck_round["RollRate"] >= 60
