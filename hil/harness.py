@@ -154,6 +154,13 @@ def check_controller(controller: str) -> str:
     return controller
 
 
+def _plant_driver_hold_s() -> float:
+    """How long the plant's damper drivers hold the last command (they, not the controller's
+    configuration, decide when the valves de-energise)."""
+    from plant_sim.damper import load_plant_damper  # noqa: PLC0415
+    return float(load_plant_damper().command_hold_s)
+
+
 def plant_damper_for(controller: str) -> str:
     if controller in ACTIVE_CONTROLLERS or controller.startswith(FIXED_PREFIX):
         return "semi-active"
@@ -229,7 +236,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         processes = lockstep["processes"]
         result["faults"] = kill_restart_report(
             processes.get("kill_restart", []), trace.cmd_t, trace.status_t, trace.status_state,
-            processes["plant"].get("driver_timeouts", []), float(config.damper.command_hold_s))
+            processes["plant"].get("driver_timeouts", []), _plant_driver_hold_s())
     if lockstep.get("tap") is not None:
         result["tap"] = lockstep["tap"]
     if lockstep.get("processes") is not None:

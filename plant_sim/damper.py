@@ -19,6 +19,9 @@ Damper side, compression +; the force resists the motion (positive in compressio
 Parameters: ``plant_sim/data/damper.toml`` (``load_plant_damper``). The kernels below work on the
 packed vector ``PlantDamper.params()`` and are shared by the vehicle's integrator
 (``plant_sim.dynamics``) and the damper dyno, so the dyno measures exactly what the vehicle has.
+numba's cache checks only the file of the function it compiled: after editing a kernel here,
+touch ``plant_sim/dynamics.py`` (or remove ``plant_sim/__pycache__``) so the vehicle's
+integrator is compiled with it.
 """
 from __future__ import annotations
 

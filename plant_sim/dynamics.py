@@ -575,7 +575,8 @@ def derivative(t, x, xdot, P, kin, damper, road, i_cmd, diag):
 def _energy(x, P, kin, road_now, cw, bw):
     """Total mechanical energy (J) relative to the static equilibrium on a flat road, for the
     road road_now (a row of ``_road``) under the wheels: kinetic (roll-axis body + wheels) + springs + end stops +
-    anti-roll bars + tires + gravity."""
+    anti-roll bars + tires + gravity. The semi-active damper's compliance store (F^2 / 2k,
+    ``plant_sim.damper``) is the damper's and not counted."""
     _travels(x, P, kin, cw)
     _body_mass(P, cw, bw, NO_TANGENTS)
     q0, q1, q2 = x[N_Q], x[N_Q + 1], x[N_Q + 2]
