@@ -329,13 +329,11 @@ class BackgroundLog(can.Listener):
         """Flush and stop the writer (once); True when everything queued reached the writer."""
         if not self._stopped:
             self._stopped = True
-            while True:
-                try:
-                    self._queue.put(_STOP_WRITER, timeout=self.stop_timeout_s)
-                    break
-                except queue.Full:
-                    log.error("%s: writer stuck, %d frame(s) not written", self.name, self.queued)
-                    return False
+            try:
+                self._queue.put(_STOP_WRITER, timeout=self.stop_timeout_s)
+            except queue.Full:
+                log.error("%s: writer stuck, %d frame(s) not written", self.name, self.queued)
+                return False
         self._thread.join(self.stop_timeout_s)
         if self._thread.is_alive():
             log.error("%s: writer did not finish within %.1f s", self.name, self.stop_timeout_s)

@@ -7,7 +7,9 @@ damper currents it commands, its loop timing (SUSP_STATUS OverrunCount, CycleLat
 frame ID the rate against the DBC cycle time, the age of the last frame and the E2E verdicts.
 
 Like ``cantools monitor`` and ``can.viewer`` it only listens (never sends) and redraws a few
-times a second, plain text so it works over SSH. The model (``MonitorState``, updated by frames
+times a second, plain text so it works over SSH. With ``--status-file PATH`` (the runner's
+``--status-file``, on the same host) it also shows what the bus cannot carry: the controller
+process's frame log (frames written, write failures such as a full disk, frames dropped). The model (``MonitorState``, updated by frames
 and by ``tick(now)``) is separate from the view (``render(state)``, a pure function returning a
 rich renderable), so the view can be tested without a terminal.
 """
@@ -28,6 +30,7 @@ from rich.text import Text
 
 from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
                                SUSP_STATUS, E2EReceiver, E2EStatus, FrameDecoder, load_database)
+from firmware_py.sdnotify import read_status_file
 from firmware_py.types import CORNERS, ControllerState, ControlMode
 
 RATE_WINDOW_S = 1.0
@@ -36,6 +39,8 @@ FAULT_SIGNALS = ("FaultStrutTimeout", "FaultImuTimeout", "FaultE2E", "FaultRange
                  "FaultOverrun", "FaultBusError", "FaultKinematics")
 # a frame is lost after 3 missed cycles (CAN matrix reception rule): show it stale from then on
 STALE_CYCLES = 3
+# The runner rewrites its status file every second: three missed rewrites mean it stopped.
+STATUS_FILE_STALE_S = 3.0
 STATE_STYLE = {ControllerState.INIT: "yellow", ControllerState.ACTIVE: "bold green",
                ControllerState.DEGRADED: "bold yellow", ControllerState.SAFE: "bold red"}
 
@@ -75,6 +80,16 @@ class MonitorState:
         self.transitions: collections.deque = collections.deque(maxlen=TRANSITIONS_SHOWN)
         self.last_state: ControllerState | None = None
         self.worst_lateness_ms = 0.0
+        self.process: dict | None = None        # the runner's --status-file, when given
+        self.process_error: str | None = None
+
+    def load_process_status(self, path) -> None:
+        """The runner's status file as it is now (an unreadable one is shown, not raised)."""
+        try:
+            self.process = read_status_file(path)
+            self.process_error = None
+        except (OSError, ValueError) as exc:
+            self.process_error = f"status file {path}: {exc}"
 
     def on_message(self, msg: can.Message) -> None:
         t = msg.timestamp
@@ -279,7 +294,38 @@ def _frames_panel(state: MonitorState) -> Panel:
     return Panel(Group(table, extra), title="frames", border_style="white")
 
 
-def render(state: MonitorState):
+def _process_panel(state: MonitorState, now_unix: float) -> Panel:
+    """The controller process's own health from its status file: above all its frame log."""
+    table = Table.grid(padding=(0, 2))
+    table.add_column(style="bold")
+    table.add_column()
+    if state.process_error:
+        table.add_row("status", Text(state.process_error, style="bold red"))
+    status = state.process or {}
+    if status:
+        age = now_unix - float(status.get("unix_time_s", now_unix))
+        running = status.get("running") and age <= STATUS_FILE_STALE_S
+        table.add_row("process", Text(
+            f"pid {status.get('pid')}, " + ("running" if running else
+                                            f"not running ({status.get('stop_reason') or f'silent {age:.0f} s'})"),
+            style="green" if running else "bold red"))
+        for entry in status.get("logs", []):
+            failing = entry.get("write_failures") or entry.get("dropped")
+            text = f"{entry.get('written', 0)} frames written"
+            if entry.get("write_failures"):
+                text += f", {entry['write_failures']} write failures ({entry.get('last_error')})"
+            if entry.get("dropped"):
+                text += f", {entry['dropped']} dropped (writer behind)"
+            table.add_row(entry.get("name", "log"), Text(text, style="bold white on red" if failing else "green"))
+        if not status.get("logs"):
+            table.add_row("frame log", Text("none (run without --log)", style="yellow"))
+        if status.get("startup_report_error"):
+            table.add_row("start-up report", Text(f"not written: {status['startup_report_error']}",
+                                                  style="bold red"))
+    return Panel(table, title="controller process (status file)", border_style="blue")
+
+
+def render(state: MonitorState, now_unix: float | None = None):
     """The whole view as a rich renderable; a pure function of ``state``."""
     elapsed = state.now - state.first_t if state.first_t is not None else 0.0
     header = Text(f"{state.title}  ", style="bold")
@@ -287,7 +333,10 @@ def render(state: MonitorState):
     top = Table.grid(expand=True, padding=(0, 1))
     top.add_column(ratio=1)
     top.add_column(ratio=1)
-    top.add_row(Group(_inputs_panel(state), _damper_panel(state)), _controller_panel(state))
+    right = _controller_panel(state)
+    if state.process is not None or state.process_error is not None:
+        right = Group(right, _process_panel(state, state.now if now_unix is None else now_unix))
+    top.add_row(Group(_inputs_panel(state), _damper_panel(state)), right)
     return Group(header, top, _frames_panel(state))
 
 
@@ -304,6 +353,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--once", action="store_true",
                         help="listen for --duration seconds, print one snapshot and exit")
     parser.add_argument("--duration", type=float, default=1.0, help="listening time with --once (s)")
+    parser.add_argument("--status-file", help="the runner's --status-file: show its frame log's health")
     return parser.parse_args(argv)
 
 
@@ -330,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.once:
             _pump(bus, state, time.monotonic() + args.duration)
             state.tick(time.time())
+            if args.status_file:
+                state.load_process_status(args.status_file)
             console.print(render(state))
             return 0
         period = 1.0 / max(args.refresh_hz, 0.1)
@@ -339,4 +391,6 @@ def main(argv: list[str] | None = None) -> int:
                 _pump(bus, state, time.monotonic() + period)
                 # bus timestamps are wall-clock (socketcan, virtual), so ages use time.time()
                 state.tick(time.time())
+                if args.status_file:
+                    state.load_process_status(args.status_file)
                 live.update(render(state), refresh=True)

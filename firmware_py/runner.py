@@ -3,6 +3,7 @@
     python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
         [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|frame|lockstep] [--duration S]
         [--log FILE] [--log-rotate-bytes N] [--listen-only] [--scenario demo] [--lock-memory]
+        [--status-file PATH]
 
 - ``--trigger clock`` (default): real-time rate keeper; frames are stamped with the monotonic
   clock when the receive thread gets them, cycles run on absolute deadlines.
@@ -26,6 +27,9 @@
   never change the controller's state or end the run. The start-up report (versions, hashes,
   bus, real-time settings obtained, logging) is logged and written next to it as
   ``<log>.meta.json`` (a failure to write it is counted the same way).
+- ``--status-file PATH``: the process's own health, which the bus does not carry (the frame
+  log's written/failed/dropped counts and last error, send and receive errors, state, cycles),
+  as JSON replaced once a second (``sdnotify.StatusFile``; ``monitor --status-file`` shows it).
 - Real time (``runtime.realtime_priority``, ``runtime.cpu_affinity``; ``--lock-memory``:
   mlockall): applied before any thread starts, so every thread inherits the CPUs and the locked
   memory. The receive thread runs SCHED_FIFO one below the loop (``scheduler.receive_priority``),
@@ -68,6 +72,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import queue
 import signal
 import sys
@@ -274,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", choices=SCENARIOS, help="built-in sensor scenario on the same channel")
     p.add_argument("--log-rotate-bytes", type=int, metavar="N",
                    help="rotate the frame log at N bytes (overrides logging.rotate_max_bytes)")
+    p.add_argument("--status-file", metavar="PATH",
+                   help="the process's health (frame log, bus, state) as JSON, once a second")
     p.add_argument("--lock-memory", action="store_true",
                    help="mlockall: keep every page in RAM (needs CAP_IPC_LOCK or LimitMEMLOCK)")
     p.add_argument("-v", "--verbose", action="count", default=0)
@@ -307,6 +314,8 @@ class Runner:
                                   listen_only=getattr(args, "listen_only", False), log_factory=log_factory,
                                   receive_priority=receive_priority(config.runtime.realtime_priority))
         self.notifier: sdnotify.SdNotifier | None = None
+        self.status_file: sdnotify.StatusFile | None = None
+        self.ended = False
         self.watchdog: sdnotify.LoopWatchdog | None = None
         self.trigger = None
         self.core = None
@@ -517,6 +526,9 @@ class Runner:
                 self.notifier = sdnotify.SdNotifier()
                 self.watchdog = sdnotify.LoopWatchdog(self.notifier, config.runtime.period_s)
                 session.start_receiving()
+                if getattr(args, "status_file", None):
+                    self.status_file = sdnotify.StatusFile(args.status_file, self.health)
+                    self.status_file.start()
                 if scenario is not None:
                     scenario.start()
                 self.notifier.ready(status=f"running on {spec.describe()}"
@@ -552,11 +564,28 @@ class Runner:
                 scenario_bus.shutdown()
             if self.notifier is not None:
                 self.notifier.close()
-        self._poll_log_failures()
+            self._poll_log_failures()
+            self.ended = True
+            if self.status_file is not None:
+                self.status_file.stop()
         duration = time.time() - t_start_wall
         drops = drop_delta(drops_before, read_drop_counters(spec.interface, spec.channel))
         print(self.summary(duration, drops, scenario))
         return code
+
+    def health(self) -> dict:
+        """What ``--status-file`` writes; reads only scalars the loop updates (another thread)."""
+        core, stats = self.core, self.core.stats
+        return {"pid": os.getpid(), "running": not self.ended,
+                "stop_reason": self.stop_reason or ("duration" if self.ended else ""),
+                "state": core.state.name, "mode": core.active_mode.name, "cycles": stats.cycles,
+                "overruns": stats.overruns, "send_failures": self.send_failures,
+                "receive_errors": self.receiver.errors if self.receiver is not None else 0,
+                "bus_reopens": self.bus_reopens, "fail_safe_sent": bool(self.fail_safe_sends),
+                "crash": repr(self.crash) if self.crash is not None else None,
+                "logs": [{"name": x.name, "written": x.written, "write_failures": x.write_failures,
+                          "dropped": x.dropped, "last_error": x.last_error} for x in self.session.logs],
+                "startup_report_error": self.sidecar_error}
 
     def _report_startup(self) -> None:
         """The start-up report after apply_realtime(): it shows the scheduling obtained. A

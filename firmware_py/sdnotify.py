@@ -8,13 +8,23 @@ the variable is absent and every call is a cheap no-op, so the runner can always
 ``LoopWatchdog`` is the policy on top: it sends ``WATCHDOG=1`` only while the control loop is
 healthy (the last completed cycle is recent and overruns are not persistent), so systemd's
 ``WatchdogSec`` restarts a controller whose loop stalls even if the process itself is alive.
+
+``StatusFile`` tells the same supervisor side, and tools on the host (``monitor
+--status-file``), what the bus cannot: the health of the process itself (its frame log above
+all), as one JSON object replaced atomically once a second by a thread of its own. Meant for a
+tmpfs (``/run``), which a full log disk does not fill.
 """
 from __future__ import annotations
 
+import json
 import os
 import socket
+import threading
 import time
-from typing import Callable, Mapping
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from firmware_py.scheduler import set_thread_scheduling
 
 NOTIFY_SOCKET_ENV = "NOTIFY_SOCKET"
 WATCHDOG_USEC_ENV = "WATCHDOG_USEC"
@@ -164,3 +174,60 @@ class LoopWatchdog:
             self.pings += 1
             return True
         return False
+
+
+class StatusFile:
+    """``snapshot()`` written as JSON to ``path`` every ``interval_s`` (and once at ``stop()``).
+
+    The thread runs at normal scheduling (it inherits the loop's otherwise). ``snapshot`` runs
+    in that thread and must only read: it gets the loop's counters as they are. A write that
+    fails is counted (``write_failures``, ``last_error``), never raised.
+    """
+
+    def __init__(self, path: str | os.PathLike, snapshot: Callable[[], Mapping[str, Any]],
+                 interval_s: float = 1.0):
+        self.path = Path(path)
+        self.snapshot = snapshot
+        self.interval_s = interval_s
+        self.writes = 0
+        self.write_failures = 0
+        self.last_error: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="status-file", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        set_thread_scheduling(0)
+        while not self._stop.wait(self.interval_s):
+            self.write()
+
+    def write(self) -> bool:
+        try:
+            text = json.dumps(dict(self.snapshot(), unix_time_s=round(time.time(), 3)),
+                              sort_keys=True, default=str)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            partial = self.path.with_name(self.path.name + ".part")
+            partial.write_text(text + "\n", "utf-8")
+            os.replace(partial, self.path)
+        except (OSError, RuntimeError, ValueError) as exc:
+            # RuntimeError: a counter dict resized by the loop while it was read; next time.
+            self.write_failures += 1
+            self.last_error = str(exc)
+            return False
+        self.writes += 1
+        return True
+
+    def stop(self) -> None:
+        """The final state (the run's last word), then the thread ends."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2 * self.interval_s + 1.0)
+        self.write()
+
+
+def read_status_file(path: str | os.PathLike) -> dict:
+    """A StatusFile's last object; OSError / ValueError when absent or unreadable."""
+    return json.loads(Path(path).read_text("utf-8"))

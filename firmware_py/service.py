@@ -6,7 +6,8 @@ has this package installed, the CAN log path, ``WatchdogSec``, ``LimitRTPRIO`` (
 ``runtime.realtime_priority``), ``CPUAffinity`` (from ``runtime.cpu_affinity``) and, for
 socketcan, a dependency on the CAN network device. The service always rotates its log
 (``--log-rotate-bytes`` when the configuration sets no rotation) and locks its memory
-(``--lock-memory`` with ``LimitMEMLOCK=infinity``). ``install`` writes the unit into a unit
+(``--lock-memory`` with ``LimitMEMLOCK=infinity``), and keeps its health in
+``/run/susp-controller/status.json`` (``monitor --status-file``). ``install`` writes the unit into a unit
 directory (keeping the previous one as ``<unit>.previous`` for a roll-back); enabling and starting
 stay explicit ``systemctl`` steps, printed at the end.
 """
@@ -27,6 +28,8 @@ UNIT_NAME = "susp-controller.service"
 DEFAULT_UNIT_DIR = "/etc/systemd/system"
 DEFAULT_CONFIG_PATH = "/etc/susp-controller/config.toml"
 DEFAULT_LOG_PATH = "/var/log/susp-controller/can.log"
+# RuntimeDirectory= of the unit: a tmpfs, writable when the log disk is full.
+STATUS_FILE_PATH = "/run/susp-controller/status.json"
 # 1 s: a hundred 10 ms cycles; the loop watchdog withholds pings after ten missed cycles, so a
 # stalled loop is restarted within about a second while scheduling noise never trips it.
 DEFAULT_WATCHDOG_S = 1.0
@@ -76,7 +79,7 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
     if config.logging.rotate_max_bytes == 0:
         args += ["--log-rotate-bytes", str(DEFAULT_SERVICE_ROTATE_BYTES)]
     # LimitMEMLOCK=infinity in the unit lets the runner lock its memory (mlockall).
-    args.append("--lock-memory")
+    args += ["--lock-memory", "--status-file", STATUS_FILE_PATH]
     fields = {
         "CHANNEL": f"{bus.interface}:{bus.channel}",
         "BUS_DEPENDENCY_LINES": bus_lines,

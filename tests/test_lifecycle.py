@@ -7,6 +7,7 @@ and send a real SIGTERM/SIGINT; a python-can bus in this process hears what the 
 from __future__ import annotations
 
 import errno
+import io
 import json
 import logging
 import os
@@ -23,7 +24,9 @@ import uuid
 import can
 import pytest
 
-from firmware_py import bus_session, canlog, runner, scheduler
+from rich.console import Console
+
+from firmware_py import bus_session, canlog, monitor, runner, scheduler, sdnotify
 from firmware_py.bus import set_receive_buffer
 from firmware_py.codec import DAMPER_CMD, SUSP_STATUS, FrameDecoder, FrameEncoder
 from firmware_py.config import load_config
@@ -398,7 +401,9 @@ def test_a_full_disk_never_stops_the_loop_and_is_counted(tmp_path, restore_signa
         writers.append(EnospcWriter())
         return writers[-1]
 
-    r, code, heard, _ = _demo_run(tmp_path, duration=1.0, log_factory=full_disk)
+    status_path = tmp_path / "run" / "status.json"
+    r, code, heard, _ = _demo_run(tmp_path, duration=1.0, log_factory=full_disk,
+                                  extra=("--status-file", str(status_path)))
     assert code == runner.EXIT_OK
     # the loop ran its cycles and sent its frames as on a healthy disk
     assert r.core.stats.cycles >= 0.9 / CONFIG.runtime.period_s
@@ -408,6 +413,45 @@ def test_a_full_disk_never_stops_the_loop_and_is_counted(tmp_path, restore_signa
     assert r.core.stats.log_write_failures == writer.attempts
     assert r.frame_log.last_error.startswith("ENOSPC")
     assert "write failure(s)" in r.summary(1.0, None, None)
+    # ... and reported where an operator looks: the status file and the monitor's view of it
+    status = sdnotify.read_status_file(status_path)
+    assert status["running"] is False and status["fail_safe_sent"] is True
+    (logged,) = status["logs"]
+    assert logged["write_failures"] == writer.attempts and logged["last_error"].startswith("ENOSPC")
+    state = monitor.MonitorState(title="t")
+    state.load_process_status(status_path)
+    text = _rendered(monitor.render(state, now_unix=status["unix_time_s"]))
+    assert f"{writer.attempts} write failures (ENOSPC" in text and "not running (duration)" in text
+
+
+def _rendered(renderable) -> str:
+    console = Console(record=True, width=200, file=io.StringIO())
+    console.print(renderable)
+    return console.export_text()
+
+
+def test_the_monitor_shows_a_missing_or_stale_status_file(tmp_path):
+    state = monitor.MonitorState(title="t")
+    state.load_process_status(tmp_path / "absent.json")
+    assert "absent.json" in _rendered(monitor.render(state))
+    path = tmp_path / "status.json"
+    writer = sdnotify.StatusFile(path, lambda: {"pid": 7, "running": True, "logs": []})
+    assert writer.write()
+    state.load_process_status(path)
+    now = sdnotify.read_status_file(path)["unix_time_s"]
+    assert "pid 7, running" in _rendered(monitor.render(state, now_unix=now))
+    stale = _rendered(monitor.render(state, now_unix=now + 10 * monitor.STATUS_FILE_STALE_S))
+    assert "not running (silent 30 s)" in stale and "run without --log" in stale
+
+
+def test_a_status_file_that_cannot_be_written_is_counted(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    writer = sdnotify.StatusFile(blocker / "status.json", lambda: {"pid": 1}, interval_s=0.01)
+    writer.start()
+    time.sleep(0.1)
+    writer.stop()
+    assert writer.writes == 0 and writer.write_failures >= 2 and writer.last_error
 
 
 def test_the_loop_never_waits_for_the_disk():
@@ -437,6 +481,52 @@ def test_the_loop_never_waits_for_the_disk():
     assert [m.arbitration_id for m in StuckWriter.written] == list(range(6))
     background.on_message_received(msgs[0])              # after the stop: ignored
     assert background.written == 6
+
+
+def test_a_disk_that_fills_and_frees_again_loses_only_the_frames_in_between(caplog):
+    class FillingDisk(can.Listener):
+        def __init__(self):
+            self.full, self.kept, self.stopped = False, [], 0
+
+        def on_message_received(self, msg):
+            if self.full:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            self.kept.append(msg.arbitration_id)
+
+        def stop(self):
+            self.stopped += 1
+            raise OSError(errno.EIO, os.strerror(errno.EIO))   # the final flush fails too
+
+    disk = FillingDisk()
+    background = canlog.BackgroundLog(disk, name="frame log")
+    for i in range(30):
+        disk.full = 10 <= i < 20
+        background.on_message_received(can.Message(arbitration_id=i, data=b""))
+        give_up = time.monotonic() + 5
+        while background.written + background.write_failures <= i and time.monotonic() < give_up:
+            time.sleep(0.001)                             # one frame at a time
+    with caplog.at_level(logging.WARNING, logger="firmware_py.canlog"):
+        assert background.stop()
+    assert disk.kept == list(range(10)) + list(range(20, 30)) and disk.stopped == 1
+    assert background.write_failures == 10 + 1 and background.written == 20
+    assert background.last_error.startswith("EIO")
+    assert "written again" in caplog.text
+
+
+def test_a_writer_stuck_for_good_does_not_hold_the_stop():
+    release = threading.Event()
+
+    class Stuck(can.Listener):
+        def on_message_received(self, msg):
+            release.wait(30)
+
+    background = canlog.BackgroundLog(Stuck(), max_queued=1, stop_timeout_s=0.1)
+    for i in range(3):
+        background.on_message_received(can.Message(arbitration_id=i, data=b""))
+    started = time.monotonic()
+    assert background.stop() is False                     # said, within its timeout
+    assert time.monotonic() - started < 5
+    release.set()
 
 
 def test_a_crashing_receive_listener_ends_the_run_fail_safe(restore_signals):
