@@ -33,6 +33,7 @@ import queue
 import re
 import shutil
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -247,9 +248,10 @@ def open_can_log(path: str | os.PathLike, logging_config: Any, **writer_kwargs: 
 # Frames a BackgroundLog holds for its writer: at the controller's ~500 frames/s, about 30 s of
 # a stalled disk (an fsync storm, a slow SD card) before frames are dropped; ~300 bytes each.
 LOG_QUEUE_FRAMES = 16384
-# How long stop() waits for the writer to write what is queued: a stuck disk must not keep the
-# process from ending (systemd's TimeoutStopSec is 5 s).
-LOG_STOP_TIMEOUT_S = 3.0
+# How long stop() waits in all for the writer to write what is queued: a stuck disk must not
+# keep the process from ending; a frame log and a shadow log together stay inside systemd's
+# TimeoutStopSec (5 s), and the fail-safe frames have gone out before either is stopped.
+LOG_STOP_TIMEOUT_S = 2.0
 _STOP_WRITER = object()
 
 
@@ -327,6 +329,7 @@ class BackgroundLog(can.Listener):
 
     def stop(self) -> bool:
         """Flush and stop the writer (once); True when everything queued reached the writer."""
+        deadline = time.monotonic() + self.stop_timeout_s
         if not self._stopped:
             self._stopped = True
             try:
@@ -334,7 +337,7 @@ class BackgroundLog(can.Listener):
             except queue.Full:
                 log.error("%s: writer stuck, %d frame(s) not written", self.name, self.queued)
                 return False
-        self._thread.join(self.stop_timeout_s)
+        self._thread.join(max(0.0, deadline - time.monotonic()))
         if self._thread.is_alive():
             log.error("%s: writer did not finish within %.1f s", self.name, self.stop_timeout_s)
             return False
