@@ -5,25 +5,20 @@ No I/O and no clock: ``on_frame`` is called for every received frame with its re
 ``firmware_py.scheduler`` (real-time clock, lockstep/replay) drive this one object, so they reach
 identical decisions for identical inputs.
 
-State machine (CAN_MATRIX.md "State"):
+The parts, each in its own module: ``supervision`` (E2E, deadlines, plausibility, bus errors),
+``state_machine`` (the states and their transitions), ``stats`` (counters, cycle timing),
+``status`` (fault flags, the frames sent). This module orchestrates them and works out the
+causes each cycle (CAN_MATRIX.md "State"):
 
-- INIT: fail-safe currents until every essential input (STRUT_POS, IMU_ACCEL, IMU_RATE received
-  and within their deadlines, all ten sensor signals plausible) is available and valid. Never
-  re-entered.
-- ACTIVE: the selected mode runs. A requested mode SAFE is *not* a fault: the state stays ACTIVE
-  with ActiveMode SAFE and the dampers get the fail-safe current.
-- DEGRADED: exactly one corner's strut signal is invalid (that corner at the fail-safe current,
-  the law allocates the other three: ``strut_valid``), or the control law reports its kinematics
-  outside the map (FaultKinematics; the law's documented fallback output is used).
-- SAFE: all four dampers at ``damper.fail_safe_current_A``, in the same cycle a cause is seen:
-  STRUT_POS or an IMU frame lost, E2E errors persisting on one of them, any IMU signal
-  implausible, two or more strut signals invalid, a bus error (error frame, bus-off, send
-  failure), ``supervision.overrun_safe_count`` overruns within ``runtime.lateness_window_s``, or
-  the control law raising. Left when no cause remains, every input that caused it having been
-  valid for ``supervision.recovery_debounce_s`` (per-input debounce, see supervision.py) and
-  no sooner than that debounce after SAFE was entered (an input's debounce runs from its
-  frame's stamp, which may lie before the cycle that acted on it); it is
-  left for DEGRADED when exactly one strut is still invalid.
+- SAFE causes: STRUT_POS or an IMU frame lost, E2E errors persisting on one of them, AccelZ or a
+  body rate implausible, two or more strut signals invalid, the bus unusable (bus-off,
+  error-passive, a persistent error rate, a failed send or receive; see
+  ``supervision.BusErrorMonitor``), ``supervision.overrun_safe_count`` overruns within
+  ``runtime.lateness_window_s``, or the control law raising.
+- DEGRADED causes: exactly one corner's strut signal invalid (that corner at the fail-safe
+  current, the law allocates the other three: ``strut_valid``); AccelX or AccelY invalid (the law
+  runs on zero horizontal components: the vertical from AccelZ and the attitude); the control law
+  reporting its kinematics outside the map (FaultKinematics; the law's fallback output is used).
 
 Fault flags of SUSP_STATUS: timeouts and E2E/range describe what is present now (E2E: an error
 within the E2E window of any received ID; range: any signal's latest sample implausible, or an
@@ -49,16 +44,16 @@ only while the requested mode is unavailable:
 """
 from __future__ import annotations
 
-import enum
 import importlib
 import logging
-import math
-from collections import Counter, deque
-from dataclasses import dataclass, field
 
 from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
                                SUSP_STATUS, E2EStatus, FrameEncoder, load_database,
                                received_frame_ids, sent_frame_ids)
+from firmware_py.state_machine import StateMachine, Transition  # noqa: F401  (re-exported)
+from firmware_py.stats import OVERRUN_COUNT_MAX, CycleTiming, RuntimeStats  # noqa: F401
+from firmware_py.status import (CURRENT_MAX_A, LATENESS_MAX_MS, STATUS_FAULT_SIGNALS,  # noqa: F401
+                                Fault, StatusEncoder, fault_of)
 from firmware_py.supervision import (ACCEL_SIGNALS, DEADLINE_TOLERANCE_S, RATE_SIGNALS,
                                      STRUT_SIGNALS, BusErrorMonitor, DebouncedValidity, Supervisor)
 from firmware_py.types import CORNERS, ControllerState, ControlMode, SupervisedInputs
@@ -72,75 +67,11 @@ _INIT, _ACTIVE, _DEGRADED, _SAFE = (ControllerState.INIT, ControllerState.ACTIVE
 _MODE_SAFE = ControlMode.SAFE
 _MODE_BY_VALUE = {int(m): m for m in ControlMode}
 
-LATENESS_MAX_MS = 655.35      # CycleLatenessMax saturates at its DBC maximum
-OVERRUN_COUNT_MAX = 65535
-CURRENT_MAX_A = 4.095
-
-
-class Fault(enum.IntFlag):
-    """Bits 0..6 are SUSP_STATUS bits 24..30 in order; the rest are internal."""
-    STRUT_TIMEOUT = 1 << 0
-    IMU_TIMEOUT = 1 << 1
-    E2E = 1 << 2
-    RANGE = 1 << 3
-    OVERRUN = 1 << 4
-    BUS_ERROR = 1 << 5
-    KINEMATICS = 1 << 6
-    MODE_REQ_TIMEOUT = 1 << 8
-    MODE_UNAVAILABLE = 1 << 9
-    CONTROL_LAW_ERROR = 1 << 10
-
-
 (_F_STRUT_TIMEOUT, _F_IMU_TIMEOUT, _F_E2E, _F_RANGE, _F_OVERRUN, _F_BUS_ERROR, _F_KINEMATICS,
  _F_MODE_REQ_TIMEOUT, _F_MODE_UNAVAILABLE, _F_CONTROL_LAW_ERROR) = (
     int(f) for f in (Fault.STRUT_TIMEOUT, Fault.IMU_TIMEOUT, Fault.E2E, Fault.RANGE, Fault.OVERRUN,
                      Fault.BUS_ERROR, Fault.KINEMATICS, Fault.MODE_REQ_TIMEOUT,
                      Fault.MODE_UNAVAILABLE, Fault.CONTROL_LAW_ERROR))
-_FAULT_BY_VALUE: dict[int, Fault] = {}
-
-STATUS_FAULT_SIGNALS = (
-    (Fault.STRUT_TIMEOUT, "FaultStrutTimeout"), (Fault.IMU_TIMEOUT, "FaultImuTimeout"),
-    (Fault.E2E, "FaultE2E"), (Fault.RANGE, "FaultRange"), (Fault.OVERRUN, "FaultOverrun"),
-    (Fault.BUS_ERROR, "FaultBusError"), (Fault.KINEMATICS, "FaultKinematics"))
-
-
-@dataclass(frozen=True, slots=True)
-class Transition:
-    t_s: float
-    from_state: ControllerState
-    to_state: ControllerState
-    cause: str
-
-
-@dataclass
-class RuntimeStats:
-    cycles: int = 0
-    # Counted on the hot path, so plain dicts (a Counter increment costs three times as much);
-    # ControllerCore fills in every ID (and every state) with 0.
-    frames_in: dict = field(default_factory=dict)              # every data frame by ID
-    frames_accepted: dict = field(default_factory=dict)        # passed length/CRC/counter
-    frames_out: dict = field(default_factory=dict)             # encoded by cycle()/safe_frames()
-    ignored_ids: Counter = field(default_factory=Counter)      # IDs SUSP does not receive
-    error_frames: int = 0
-    remote_frames: int = 0
-    extended_frames: int = 0
-    e2e: dict = field(default_factory=dict)                    # ID -> codec.E2ECounters
-    plausibility: Counter = field(default_factory=Counter)     # kind -> samples
-    plausibility_by_signal: dict = field(default_factory=dict)  # (signal, kind) -> samples
-    timeouts: Counter = field(default_factory=Counter)         # ID -> loss events
-    mode_req_invalid: int = 0                                  # frames with ModeReq 4..15
-    mode_req_lost: int = 0                                     # SUSP_MODE_REQ loss events
-    mode_unavailable_cycles: int = 0
-    overruns: int = 0                                          # missed deadlines
-    bus_errors: Counter = field(default_factory=Counter)       # reason -> events
-    state_cycles: dict = field(default_factory=dict)           # ControllerState -> cycles
-    law_errors: int = 0
-    law_nonfinite: int = 0
-    # The frame log (written off the cycle thread by the runner): counted, never a fault of the
-    # controller's state.
-    log_write_failures: int = 0
-    log_frames_dropped: int = 0
-
 
 def _load_control_law(config):
     """(law, None) or (None, reason): the control law is optional until it is installed."""
@@ -193,9 +124,13 @@ class ControllerCore:
         self.requested_mode = self.default_mode
         self.active_mode = ControlMode.SAFE
         self.active_mode = self._runnable(self.requested_mode)
-        self.state = ControllerState.INIT
+        debounce = config.supervision.recovery_debounce_s
+        # SAFE is held at least the debounce after it was entered, whatever the inputs' own
+        # debounces say: they run from the frames' stamps, which may lie before the cycle that
+        # went SAFE (a frame stamped on a cycle boundary, a backdated stamp), and the outage must
+        # not be shorter than the debounce for it.
+        self.state_machine = StateMachine(safe_dwell_s=debounce)
         self.faults = Fault(0)
-        self.transitions: list[Transition] = []
         received = sorted(received_frame_ids(self.db))
         sent = sorted(sent_frame_ids(self.db) | {DAMPER_CMD, SUSP_STATUS})
         self.stats = RuntimeStats(frames_in=dict.fromkeys(received, 0),
@@ -207,26 +142,17 @@ class ControllerCore:
         self.last_output = None
         self.last_currents_A: tuple[float, float, float, float] = (self.fail_safe_current_A,) * 4
         self.last_inputs: SupervisedInputs | None = None
-        debounce = config.supervision.recovery_debounce_s
         sup_cfg = config.supervision
         self.bus_errors = BusErrorMonitor(sup_cfg.bus_error_window_s, sup_cfg.bus_error_frames_max,
                                           debounce)
         self._overrun = DebouncedValidity(debounce)
         self._kinematics = DebouncedValidity(debounce)
         self._law_health = DebouncedValidity(debounce)
-        # SAFE is held at least this long after it was entered, whatever the inputs' own
-        # debounces say: they run from the frames' stamps, which may lie before the cycle that
-        # went SAFE (a frame stamped on a cycle boundary, a backdated stamp), and the outage must
-        # not be shorter than the debounce for it.
-        self._safe_dwell_s = debounce
-        self._safe_entered_t = -math.inf
         self._law_error_text = ""
         # (time, reason, severe, error frame ID and data or None)
         self._pending_bus_errors: list[tuple] = []
-        self._overrun_times: deque = deque()
-        self._overrun_count = 0
-        self._lateness: deque = deque()          # (t, lateness) with decreasing lateness: window max
-        self._lateness_window_s = float(config.runtime.lateness_window_s)
+        self.timing = CycleTiming(float(config.runtime.lateness_window_s))
+        self._overrun_safe_count = sup_cfg.overrun_safe_count
         self._law_fed_previous_cycle = False
         self._last_mode_raw: int | None = None
         self._mode_req_was_present = False
@@ -249,23 +175,18 @@ class ControllerCore:
         self._strut_valid = [False, False, False, False]
         self._inputs_buffer = SupervisedInputs(t_s=0.0)
         self._fail_safe_currents = (self.fail_safe_current_A,) * 4
-        command_names = self.encoder.codecs[DAMPER_CMD].value_names
-        order = tuple(command_names.index(f"Current_{c.upper()}") for c in CORNERS)
-        self._command_order = None if order == (0, 1, 2, 3) else order
-        status_names = self.encoder.codecs[SUSP_STATUS].value_names
-        self._status_values: list[float] = [0] * len(status_names)
-        self._status_flags: int | None = None   # the fault bits _status_values holds
-        self._status_fault_slots = tuple((int(bit), status_names.index(name))
-                                         for bit, name in STATUS_FAULT_SIGNALS)
-        self._status_state = status_names.index("State")
-        self._status_mode = status_names.index("ActiveMode")
-        self._status_overruns = status_names.index("OverrunCount")
-        self._status_lateness = status_names.index("CycleLatenessMax")
-        if len(status_names) != len(self._status_fault_slots) + 4:
-            raise ValueError(f"SUSP_STATUS signals {status_names} are not the ones this runtime "
-                             "fills")
+        self.status_encoder = StatusEncoder(self.encoder)
         if self.active_mode != self.requested_mode:
             self._report_unavailable(self.requested_mode)
+
+    @property
+    def state(self) -> ControllerState:
+        return self.state_machine.state
+
+    @property
+    def transitions(self) -> list[Transition]:
+        """The newest transitions (bounded: ``state_machine.TRANSITION_HISTORY``)."""
+        return self.state_machine.transitions
 
     # ----------------------------------------------------------------------------------------
     # inputs
@@ -410,7 +331,7 @@ class ControllerCore:
     def safe_frames(self, t_s: float, cause: str = "shutdown") -> list[tuple[int, bytes]]:
         """Fail-safe DAMPER_CMD and a SAFE SUSP_STATUS (shutdown, fatal errors)."""
         if self.state != ControllerState.SAFE:
-            self._transition(t_s, ControllerState.SAFE, cause)
+            self.state_machine.enter(t_s, ControllerState.SAFE, cause)
         currents = (self.fail_safe_current_A,) * 4
         self.last_currents_A = currents
         return self._encode(currents)
@@ -434,38 +355,27 @@ class ControllerCore:
         self._pending_bus_errors.clear()
 
     def _timing(self, t_s, lateness_s, overrun, missed_cycles) -> None:
-        window = self._lateness
-        while window and window[-1][1] <= lateness_s:
-            window.pop()
-        window.append((t_s, lateness_s))
-        horizon = t_s - self._lateness_window_s
-        while window[0][0] <= horizon:
-            window.popleft()
-        times = self._overrun_times
-        if overrun:
-            missed = 1 if missed_cycles is None else max(1, int(missed_cycles))
+        timing = self.timing
+        missed = timing.record(t_s, lateness_s, overrun, missed_cycles)
+        if missed:
             self.stats.overruns += missed
-            self._overrun_count = min(OVERRUN_COUNT_MAX, self._overrun_count + missed)
-            times.append(t_s)
             log.warning("overrun: cycle started %.2f ms late, %d deadline(s) skipped",
                         lateness_s * 1e3, missed,
                         extra={"fields": {"event": "overrun", "t_s": t_s, "lateness_s": lateness_s,
                                           "missed": missed}})
-        while times and times[0] <= horizon:
-            times.popleft()
-        limit = self.config.supervision.overrun_safe_count
-        if limit and len(times) >= limit:
+        limit = self._overrun_safe_count
+        if limit and timing.overruns_in_window >= limit:
             self._overrun.fault(t_s)
         else:
             self._overrun.clear()
 
     @property
     def cycle_lateness_max_s(self) -> float:
-        return self._lateness[0][1] if self._lateness else 0.0
+        return self.timing.lateness_max_s
 
     @property
     def overrun_count(self) -> int:
-        return self._overrun_count
+        return self.timing.overrun_count
 
     def _runnable(self, mode: ControlMode) -> ControlMode:
         """The mode that runs for a request: the request when available, else the current mode
@@ -625,42 +535,10 @@ class ControllerCore:
 
     def _decide_state(self, t_s: float, safe_causes: list[str], degraded_causes: list[str],
                       strut_valid: list[bool]) -> None:
-        state = self.state
-        if state is _INIT:
-            # Every input valid, including all four struts; kinematics outside the map is not an
-            # input fault and leaves INIT for DEGRADED.
-            if not safe_causes and all(strut_valid) and self._accel_xy_valid:
-                target = ControllerState.DEGRADED if degraded_causes else ControllerState.ACTIVE
-                cause = "all essential inputs valid"
-                if degraded_causes:
-                    cause += "; " + "; ".join(degraded_causes)
-                self._transition(t_s, target, cause)
-            return
-        if safe_causes:
-            if state is not _SAFE:
-                self._transition(t_s, ControllerState.SAFE, "; ".join(safe_causes))
-            return
-        if state is _SAFE and t_s - self._safe_entered_t < self._safe_dwell_s - DEADLINE_TOLERANCE_S:
-            return
-        if degraded_causes:
-            if state is not _DEGRADED:
-                self._transition(t_s, ControllerState.DEGRADED, "; ".join(degraded_causes))
-            return
-        if state is not _ACTIVE:
-            cause = ("inputs valid for the recovery debounce" if state == ControllerState.SAFE
-                     else "degraded cause cleared")
-            self._transition(t_s, ControllerState.ACTIVE, cause)
-
-    def _transition(self, t_s: float, to_state: ControllerState, cause: str) -> None:
-        if to_state is _SAFE:
-            self._safe_entered_t = t_s
-        record = Transition(t_s, self.state, to_state, cause)
-        self.transitions.append(record)
-        log.info("transition %s -> %s at t=%.3f s: %s", record.from_state.name, to_state.name,
-                 t_s, cause,
-                 extra={"fields": {"event": "transition", "t_s": t_s, "from": record.from_state.name,
-                                   "to": to_state.name, "cause": cause}})
-        self.state = to_state
+        # INIT waits for every input, all four struts and both horizontal accelerations included
+        ready = (strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]
+                 and self._accel_xy_valid)
+        self.state_machine.decide(t_s, safe_causes, degraded_causes, ready)
 
     def _fault_flags(self, t_s: float) -> Fault:
         # Plain int arithmetic: each IntFlag operation costs an enum construction.
@@ -687,7 +565,7 @@ class ControllerCore:
                 if frame.implausible:
                     flags |= _F_RANGE
                     break
-        if self._overrun_times:
+        if self.timing.overruns_in_window:
             flags |= _F_OVERRUN
         if self.bus_errors.errors_present(t_s) or not self.bus_errors.valid(t_s):
             flags |= _F_BUS_ERROR
@@ -699,10 +577,7 @@ class ControllerCore:
             flags |= _F_MODE_UNAVAILABLE
         if not self._law_health.valid(t_s):
             flags |= _F_CONTROL_LAW_ERROR
-        fault = _FAULT_BY_VALUE.get(flags)
-        if fault is None:
-            fault = _FAULT_BY_VALUE[flags] = Fault(flags)
-        return fault
+        return fault_of(flags)
 
     def _currents(self, law_output, strut_valid: list[bool]) -> tuple[float, float, float, float]:
         fail_safe = self.fail_safe_current_A
@@ -727,26 +602,10 @@ class ControllerCore:
         return tuple(currents)
 
     def _encode(self, currents) -> list[tuple[int, bytes]]:
-        encoder = self.encoder
-        if self._command_order is None:
-            command = currents
-        else:
-            command = [currents[i] for i in self._command_order]
-        cmd = (DAMPER_CMD, encoder.encode_values(DAMPER_CMD, command))
-        flags = int(self.faults)
-        values = self._status_values
-        if flags != self._status_flags:
-            self._status_flags = flags
-            for bit, index in self._status_fault_slots:
-                values[index] = 1 if flags & bit else 0
-        values[self._status_state] = int(self.state)
-        values[self._status_mode] = int(self.active_mode)
-        values[self._status_overruns] = self._overrun_count
-        lateness = self._lateness
-        values[self._status_lateness] = min(LATENESS_MAX_MS,
-                                            max(0.0, (lateness[0][1] if lateness else 0.0) * 1e3))
-        status = (SUSP_STATUS, encoder.encode_values(SUSP_STATUS, values))
+        timing = self.timing
+        frames = self.status_encoder.encode(currents, self.state, self.active_mode, int(self.faults),
+                                            timing.overrun_count, timing.lateness_max_s)
         frames_out = self.stats.frames_out
         frames_out[DAMPER_CMD] += 1
         frames_out[SUSP_STATUS] += 1
-        return [cmd, status]
+        return frames

@@ -228,8 +228,9 @@ FORBIDDEN_CALLS = {"eval", "exec", "compile", "__import__", "execfile", "input"}
 # part of the generated source (checked dynamically below).
 REVIEWED_EXEC = {("codec.py", "exec"), ("codec.py", "compile")}
 # Module names for import_module: literals, or a lookup in a module-level table of literals.
-RECEIVE_PATH = ("runtime.py", "supervision.py", "scheduler.py", "codec.py", "damper.py", "types.py",
-                "control", "kinematics/rollaxis.py")
+RECEIVE_PATH = ("runtime.py", "supervision.py", "state_machine.py", "stats.py", "status.py",
+                "scheduler.py", "codec.py", "damper.py", "types.py", "control",
+                "kinematics/rollaxis.py")
 FILE_CALLS = {"open", "Path", "read_text", "read_bytes", "write_text", "write_bytes", "unlink",
               "rmtree", "remove", "rename", "replace", "mkdir", "makedirs", "chdir", "system",
               "popen", "Popen", "run", "call", "check_output", "load", "loads"}
