@@ -52,7 +52,10 @@ def _run_parser(sub) -> None:
                         "that current, e.g. fixed:1.2)")
     p.add_argument("--track", required=True, help="track name (python -m plant_sim tracks)")
     p.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
-    p.add_argument("--duration", type=float, default=None, help="seconds; default: the track's")
+    p.add_argument("--duration", type=float, default=None,
+                   help="seconds on the track, after the run-up from rest; default: the track's")
+    p.add_argument("--vehicle", default="nominal",
+                   help="the plant's vehicle as built: nominal | mismatch | a TOML file (plant_sim/params.py)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--bus", choices=BUSES, default="virtual")
     p.add_argument("--channel", default=None,
@@ -77,6 +80,8 @@ def _compare_parser(sub) -> None:
     p.add_argument("--fixed-currents", type=_current_list, default=None, metavar="A,A,...|none",
                    help="the fixed settings swept for the best-fixed baseline (default 0, 0.25, ... 2 A; "
                         "none: no sweep)")
+    p.add_argument("--no-robustness", action="store_true",
+                   help="skip the robustness column (every controller again on the mismatch vehicle)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: CPU count)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--config", default=None)
@@ -127,7 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     from firmware_py.config import ConfigError, load_config  # noqa: PLC0415  (keeps --help fast)
     try:
         config = load_config(args.config)
-    except ConfigError as exc:
+        if getattr(args, "vehicle", None) is not None:
+            from plant_sim.params import load_vehicle  # noqa: PLC0415
+            load_vehicle(args.vehicle)     # a bad vehicle is refused before any run starts
+    except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
@@ -147,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
                                   args.seed, bus=args.bus, channel=args.channel,
                                   realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
-                                  tap=tap, process_faults=process_faults)
+                                  tap=tap, process_faults=process_faults, vehicle=args.vehicle)
         print(json.dumps(_headline(metrics), indent=1))
         print(f"wrote {args.out}/metrics.json, can.log, report.png")
         return 0
@@ -162,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"error: --fixed-currents: {exc}", file=sys.stderr)
                 return 2
         result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs, seed=args.seed,
-                                fixed_currents=fixed)
+                                fixed_currents=fixed, robustness=not args.no_robustness)
         print((args.out / "compare.md").read_text("utf-8"))
         return 0 if result["complete"] else 1
     if args.verb == "demo":

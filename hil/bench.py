@@ -159,8 +159,8 @@ def record_sensor_traffic(config, duration_s: float, seed: int = 1, mode=None,
     speed = TRACKS[PLANT_TRACK].default_speed_kmh
     length = duration_s * speed / 3.6 + 20.0
     track = long_track(PLANT_TRACK, length, seed)
-    plant = VehiclePlant(config, track, speed, seed, damper="semi-active", record_hz=0.0,
-                         mode_request=mode)
+    plant = VehiclePlant("nominal", track, speed, seed, damper="semi-active", record_hz=0.0,
+                         mode_request=int(mode), start_at_rest=False)
     core = ControllerCore(config, mode)
     trigger = FrameTrigger(core, period)
     cycles = int(round(duration_s / period))
@@ -715,7 +715,7 @@ def bench_plant(config, sim_seconds: float, seed: int = 1, repeats: int = DEFAUL
     steps = int(round(sim_seconds / period))
     factors = []
     for _ in range(max(1, repeats)):
-        plant = VehiclePlant(config, track, track.speed_kmh, seed, damper="semi-active")
+        plant = VehiclePlant("nominal", track, track.speed_kmh, seed, damper="semi-active", start_at_rest=False)
         plant.apply_currents(currents, 0.0)
         plant.advance(period)   # compiled kernels loaded before the clock starts
         t = time.perf_counter()

@@ -8,6 +8,11 @@ The "best fixed setting" is the plant's own semi-active damper held at a constan
 (``fixed:CURRENT_A``, no controller), swept over the drivers' range (``FIXED_SWEEP_A``): per case
 the sweep's run with the lowest heave RMS is the ``best-fixed`` column, and a controller is worth
 what it gains over that (the passive references are other dampers).
+
+The comparison runs on the nominal vehicle (the vehicle the controller is calibrated for: like
+with like). Its robustness column runs every controller again, unchanged, on the ``mismatch``
+vehicle (plant_sim/data/mismatch.toml: payload +15 %, CG 0.2 m higher, damper force -10 %, tire
+rate -10 %), into ``runs-mismatch/``.
 """
 from __future__ import annotations
 
@@ -24,6 +29,8 @@ from hil import report
 from hil.reference import TABLE_METRICS, load_reference, reference_value
 
 CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra")
+NOMINAL_VEHICLE = "nominal"
+ROBUSTNESS_VEHICLE = "mismatch"
 REFERENCE_CONTROLLERS = ("passive", "sky-cg", "sky-ra")   # what [T] tabulates
 SEMI_ACTIVE = ("sky-cg", "sky-ra")
 # 0 ... 2 A by 0.25 A: the plant damper's whole range (plant_sim/data/damper.toml).
@@ -60,6 +67,8 @@ CASES = (
 )
 CASE_BY_KEY = {c.key: c for c in CASES}
 DEMO_CASES = ("iso-rough@10", "washboard-asym@10")
+# --quick (a smoke test): seconds on the track after the run-up; too short for the full window,
+# so each run scores the second half of its time on the track (its metrics.json says so).
 QUICK_DURATION_S = 6.0
 DEMO_DURATION_S = None  # the tracks' full length: the same runs as those cases of compare
 
@@ -69,33 +78,34 @@ DEMO_DURATION_S = None  # the tracks' full length: the same runs as those cases 
 # --------------------------------------------------------------------------------------------
 def _run_one(job: tuple) -> tuple[str, str, dict]:
     from hil.harness import run_closed_loop  # noqa: PLC0415  (imported in the worker)
-    config, case_key, controller, duration_s, seed, out_dir = job
+    config, case_key, controller, duration_s, seed, out_dir, vehicle = job
     case = CASE_BY_KEY[case_key]
     metrics = run_closed_loop(config, controller, case.track, case.speed_kmh, duration_s, seed,
-                              out_dir=Path(out_dir))
+                              out_dir=Path(out_dir), vehicle=vehicle)
     return case_key, controller, metrics
 
 
-def run_dir(out_dir: Path, case_key: str, controller: str) -> Path:
-    return out_dir / "runs" / case_key.replace("@", "_at_") / controller
+def run_dir(out_dir: Path, case_key: str, controller: str, vehicle: str = NOMINAL_VEHICLE) -> Path:
+    runs = "runs" if vehicle == NOMINAL_VEHICLE else f"runs-{Path(vehicle).stem}"
+    return out_dir / runs / case_key.replace("@", "_at_") / controller
 
 
-def load_matrix(out_dir: Path, cases, controllers) -> dict[str, dict[str, dict]]:
+def load_matrix(out_dir: Path, cases, controllers, vehicle: str = NOMINAL_VEHICLE) -> dict[str, dict[str, dict]]:
     """The metrics of runs already on disk (to rebuild tables and charts without re-running)."""
     results: dict[str, dict[str, dict]] = {c: {} for c in cases}
     for c in cases:
         for k in controllers:
-            path = run_dir(out_dir, c, k) / "metrics.json"
+            path = run_dir(out_dir, c, k, vehicle) / "metrics.json"
             if path.exists():
                 results[c][k] = json.loads(path.read_text("utf-8"))
     return results
 
 
 def run_matrix(config, cases, controllers, out_dir: Path, *, duration_s: float | None, seed: int,
-               jobs: int | None, desc: str) -> dict[str, dict[str, dict]]:
-    """Run every (case, controller) into ``out_dir/runs/<case>/<controller>``; returns
-    results[case][controller] = metrics."""
-    jobs_list = [(config, c, k, duration_s, seed, str(run_dir(out_dir, c, k)))
+               jobs: int | None, desc: str, vehicle: str = NOMINAL_VEHICLE) -> dict[str, dict[str, dict]]:
+    """Run every (case, controller) on ``vehicle`` into ``out_dir/runs[-vehicle]/<case>/<controller>``;
+    returns results[case][controller] = metrics."""
+    jobs_list = [(config, c, k, duration_s, seed, str(run_dir(out_dir, c, k, vehicle)), vehicle)
                  for c in cases for k in controllers]
     results: dict[str, dict[str, dict]] = {c: {} for c in cases}
     workers = max(1, min(jobs or os.cpu_count() or 1, len(jobs_list)))
@@ -300,6 +310,34 @@ def comparison_tables(results: dict[str, dict[str, dict]], controllers=CONTROLLE
     return "\n".join(lines), data
 
 
+def robustness_table(nominal: dict[str, dict[str, dict]], mismatched: dict[str, dict[str, dict]],
+                     controllers=CONTROLLERS) -> tuple[str, dict]:
+    """Heave RMS of every controller on the nominal and on the mismatched vehicle, per case: each
+    cell "nominal -> mismatch (mismatch / nominal)", then sky-ra over the baseline (best fixed
+    setting, else passive) of each vehicle."""
+    # each vehicle's own best fixed setting when the sweep ran, else its passive damper
+    baseline = BEST_FIXED if BEST_FIXED in controllers else "passive"
+    lines = [f"### Robustness: heave RMS [m/s²], nominal -> {ROBUSTNESS_VEHICLE} vehicle (ratio)", "",
+             "| case | " + " | ".join(controllers)
+             + f" | sky-ra/{baseline} nominal | sky-ra/{baseline} {ROBUSTNESS_VEHICLE} |",
+             "|" + "---|" * (len(controllers) + 3)]
+    data: dict = {}
+    for case in nominal:
+        row, data[case] = [case], {}
+        for k in controllers:
+            a = (nominal[case].get(k) or {}).get("heave_rms")
+            b = ((mismatched.get(case) or {}).get(k) or {}).get("heave_rms")
+            data[case][k] = {"nominal": a, ROBUSTNESS_VEHICLE: b, "ratio": _ratio(b, a)}
+            row.append(f"{_fmt(a)} -> {_fmt(b)} ({_fmt(_ratio(b, a), 3)})")
+        for vehicle, runs in (("nominal", nominal[case]), (ROBUSTNESS_VEHICLE, mismatched.get(case) or {})):
+            r = _ratio((runs.get("sky-ra") or {}).get("heave_rms"), (runs.get(baseline) or {}).get("heave_rms"))
+            data[case][f"sky-ra/{baseline} {vehicle}"] = r
+            row.append(_fmt(r, 3))
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
+    return "\n".join(lines), data
+
+
 def targets_markdown(targets: list[dict]) -> str:
     lines = ["| target | value | limit | result |", "|---|---|---|---|"]
     for t in targets:
@@ -341,12 +379,12 @@ def damper_curves(config, out_dir: Path) -> str:
     from plant_sim import vehicle  # noqa: PLC0415
     from plant_sim.tracks import make_track  # noqa: PLC0415
     v_ext = np.linspace(-1.0, 1.0, 401)   # damper extension velocity (rebound +)
-    plant = vehicle.VehiclePlant(config, make_track("bump-sym", 0), damper="passive", record_hz=0)
+    plant = vehicle.VehiclePlant(NOMINAL_VEHICLE, make_track("bump-sym", 0), damper="passive", record_hz=0)
     semi = plant.plant_damper
     # Tension in the damper (rebound +): the plant's force resists compression, so -F(-v).
     soft = np.array([-semi.steady_force(-x, semi.current_min_A) for x in v_ext])
     firm = np.array([-semi.steady_force(-x, semi.current_max_A) for x in v_ext])
-    mr0 = config.damper.motion_ratio
+    mr0 = plant.vehicle.damper.motion_ratio
     # The passive damper's force() takes compression speed and returns the force resisting it.
     curves = {"passive": np.array([-plant.passive_damper.force(-x) for x in v_ext])}
     for name, zeta in (("passive-ride", vehicle.ZETA_PASSIVE_RIDE), ("passive-handling", vehicle.ZETA_PASSIVE_HANDLING)):
@@ -359,7 +397,7 @@ def damper_curves(config, out_dir: Path) -> str:
 # --------------------------------------------------------------------------------------------
 # verbs
 # --------------------------------------------------------------------------------------------
-def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -> dict:
+def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict, mismatched=None) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     targets = evaluate_targets(results)
     has_fixed = any(BEST_FIXED in runs for runs in results.values())
@@ -368,6 +406,10 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -
     md, table_data = comparison_tables(results, controllers)
     if has_fixed:
         md += "\n" + best_fixed_markdown(results)
+    robustness = None
+    if mismatched is not None:
+        robust_md, robustness = robustness_table(results, mismatched, controllers)
+        md = robust_md + "\n" + md
     charts = bar_charts(results, out_dir, controllers)
     charts.append(damper_curves(config, out_dir))
     ref = load_reference()
@@ -376,13 +418,19 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict) -
               f"Ours (this project's plant and controllers, seed {meta['seed']}, "
               f"{meta['duration_note']}) with the reference's value in brackets: {ref['source']}.",
               "Reference notes: " + " ".join(ref["notes"]), "",
-              "Settling time excluded from every metric: see each run's metrics.json (`settle_s`).", "",
+              f"Vehicle: {NOMINAL_VEHICLE} (as calibrated)"
+              + (f"; robustness column: every controller again on the {ROBUSTNESS_VEHICLE} vehicle." if mismatched is not None else "."),
+              "Each run starts at rest before the track; the metrics window opens when both axles are past "
+              "the track's ramp and the vehicle has settled (each run's metrics.json, `window`).", "",
               "## Targets", "", targets_markdown(targets), ""]
     text = "\n".join(header) + "\n## Tables\n\n" + md
     result = {**meta, "targets": targets, "tables": table_data, "charts": charts,
               "runs": {case: {k: results[case][k] for k in (*controllers, *meta.get("fixed_sweep", ()))
                               if k in results[case]} for case in results},
               "complete": all(k in results[c] for c in results for k in controllers)}
+    if mismatched is not None:
+        result["robustness"] = {"vehicle": ROBUSTNESS_VEHICLE, "heave_rms": robustness}
+        result["complete"] = result["complete"] and all(k in mismatched.get(c, {}) for c in results for k in controllers)
     (out_dir / f"{meta['name']}.json").write_text(json.dumps(result, indent=1), "utf-8")
     (out_dir / f"{meta['name']}.md").write_text(text, "utf-8")
     result["markdown"] = text
@@ -403,21 +451,30 @@ def provenance(config) -> dict:
 
 
 def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1,
-                   fixed_currents=FIXED_SWEEP_A) -> dict:
+                   fixed_currents=FIXED_SWEEP_A, robustness: bool = True, cases=None) -> dict:
     """Every case for every controller and every fixed setting of ``fixed_currents`` (empty: no
-    sweep, no best-fixed column)."""
+    sweep, no best-fixed column), on the nominal vehicle and (``robustness``) on the mismatched
+    one."""
     duration = QUICK_DURATION_S if quick else None
+    keys = [c.key for c in CASES] if cases is None else list(cases)
     fixed = fixed_controllers(fixed_currents)
-    results = run_matrix(config, [c.key for c in CASES], CONTROLLERS + fixed, out_dir, duration_s=duration,
+    results = run_matrix(config, keys, CONTROLLERS + fixed, out_dir, duration_s=duration,
                          seed=seed, jobs=jobs, desc="compare")
+    mismatched = None
+    if robustness:
+        mismatched = run_matrix(config, keys, CONTROLLERS + fixed, out_dir, duration_s=duration, seed=seed,
+                                jobs=jobs, desc=f"compare ({ROBUSTNESS_VEHICLE})", vehicle=ROBUSTNESS_VEHICLE)
     columns = CONTROLLERS
     if fixed:
         add_best_fixed(results, fixed)
+        if mismatched is not None:
+            add_best_fixed(mismatched, fixed)
         columns = CONTROLLERS + (BEST_FIXED,)
     meta = {"name": "compare", "title": "Comparison with [T] tables 5-11", "seed": seed, "quick": quick,
-            "duration_note": f"{QUICK_DURATION_S} s runs (--quick)" if quick else "each track's full duration",
+            "duration_note": f"{QUICK_DURATION_S} s on the track (--quick)" if quick else "each track's full duration",
             "fixed_sweep": list(fixed)}
-    return _write_outputs(results, out_dir, config=config, controllers=columns, meta=meta)
+    return _write_outputs(results, out_dir, config=config, controllers=columns, meta=meta,
+                          mismatched=mismatched)
 
 
 def demo_table(results: dict[str, dict[str, dict]]) -> str:

@@ -56,9 +56,11 @@ PASSIVE_CONTROLLERS = ("passive", "passive-ride", "passive-handling")
 ACTIVE_CONTROLLERS = ("sky-cg", "sky-ra")
 CONTROLLERS = PASSIVE_CONTROLLERS + ACTIVE_CONTROLLERS
 FIXED_PREFIX = "fixed:"
-# Settling time excluded from every metric: the body settles from the static start and the
-# controller leaves INIT within a few cycles; 2 s is more than 3 time constants of the slowest
-# (0.9 Hz, zeta >= 0.2) body mode and of the ISO 2631 0.4 Hz band limit.
+# The vehicle starts at rest on flat ground and drives onto the track over its ramp; the metrics
+# window opens when both axles are past the ramp and this settling time more has passed: 2 s is
+# more than 3 time constants of the slowest (0.9 Hz, zeta >= 0.2) body mode and of the ISO 2631
+# 0.4 Hz band limit. The controller runs from t = 0 (at rest): its start is in the run, and in
+# can.log and the report, only not in the scores.
 DEFAULT_SETTLE_S = 2.0
 # Plant signals for the metrics: 500 Hz resolves everything up to the ISO 2631 weightings'
 # 80 Hz and wheel hop (9 Hz) many times over; the weighting filter upsamples internally.
@@ -168,7 +170,7 @@ def plant_damper_for(controller: str) -> str:
 
 
 def resolve_run(track: str, speed_kmh: float | None, duration_s: float | None, seed: int):
-    """(track object, speed, duration) with the track's defaults filled in."""
+    """(track object, speed, duration on the track) with the track's defaults filled in."""
     from plant_sim.tracks import TRACKS, make_track  # noqa: PLC0415
     if track not in TRACKS:
         raise ValueError(f"unknown track {track!r} (known: {', '.join(TRACKS)})")
@@ -178,22 +180,52 @@ def resolve_run(track: str, speed_kmh: float | None, duration_s: float | None, s
     return track_obj, speed, duration
 
 
+def metrics_window(drive, duration_on_track_s: float, settle_s: float) -> dict:
+    """What the metrics score: from both axles past the ramp plus ``settle_s`` to the end of the
+    run; a run too short for that scores the second half of its time on the track, and says so."""
+    end = drive.track_reached_s + duration_on_track_s
+    start = drive.on_track_s + settle_s
+    reason = (f"after the vehicle reaches the track and settles: at rest on flat ground from t = 0, "
+              f"driving off at {drive.standstill_s:g} s, front axle "
+              f"on the track at {drive.track_reached_s:.3f} s, both axles past the {drive.ramp_m:g} m ramp "
+              f"at {drive.on_track_s:.3f} s, then {settle_s:g} s of settling")
+    if start > end - 0.5 * duration_on_track_s:
+        start = drive.track_reached_s + 0.5 * duration_on_track_s
+        reason = (f"shortened (the run ends before the vehicle is on the track and settled): the second "
+                  f"half of the {duration_on_track_s:g} s on the track, front axle on the track at "
+                  f"{drive.track_reached_s:.3f} s")
+    return {"start_s": start, "end_s": end, "reason": reason, "track_reached_s": drive.track_reached_s,
+            "on_track_s": drive.on_track_s, "settle_s": settle_s}
+
+
 def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None = None,
                     duration_s: float | None = None, seed: int = 1, *, bus: str = "virtual",
                     channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
                     out_dir: Path | str, tap: Tap | None = None, process_faults=(),
-                    write_report: bool = True) -> dict:
+                    write_report: bool = True, vehicle: str = "nominal", start_at_rest: bool = True) -> dict:
     """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
     faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
-    processes (``hil.faults.process_faults``)."""
+    processes (``hil.faults.process_faults``). ``config`` is the controller's; the plant is the
+    vehicle as built, ``vehicle`` (a ``plant_sim.params`` preset or TOML file). The vehicle starts
+    at rest before the track (``start_at_rest=False``: at speed on the track's start from t = 0,
+    for studies of a vehicle already driving); ``duration_s`` is the time from when it reaches
+    the track."""
+    from plant_sim.params import load_vehicle  # noqa: PLC0415
+    from plant_sim.vehicle import drive_profile  # noqa: PLC0415
     check_controller(controller)
     if fixed_current_of(controller) is not None and bus != "virtual":
         raise ValueError(f"{controller}: a fixed setting runs on the virtual bus (--bus virtual)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
+    track_obj, speed, on_track = resolve_run(track, speed_kmh, duration_s, seed)
+    vehicle_params = load_vehicle(vehicle)
+    drive = drive_profile(vehicle_params, speed, start_at_rest)
     settle = DEFAULT_SETTLE_S if settle_s is None else float(settle_s)
-    settle = min(settle, duration / 2.0)
+    window = metrics_window(drive, on_track, settle)
+    # whole control periods, so that every pacing (virtual, lockstep processes) runs the same cycles
+    period = float(config.runtime.period_s)
+    duration = round(window["end_s"] / period) * period
+    window["end_s"] = duration
     log_path = out_dir / "can.log"
 
     if bus == "virtual":
@@ -202,7 +234,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         if process_faults:
             raise ValueError("kill-restart needs separate processes (--bus udp_multicast or socketcan)")
         record, lockstep = _run_virtual(config, controller, track_obj, speed, duration, seed,
-                                        channel, log_path, tap)
+                                        channel, log_path, tap, vehicle_params, start_at_rest)
         timing_kwargs = {"timing_basis": TIMING_BASIS_LOCKSTEP,
                          "cycle_lateness_s": lockstep["lateness_s"], "overruns": lockstep["overruns"]}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(lockstep["wallclock"], indent=1), "utf-8")
@@ -213,7 +245,8 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         record, processes = run_separate_processes(config, controller, track, speed, duration, seed,
                                                    bus=bus, channel=channel, realtime=realtime,
                                                    log_path=log_path, out_dir=out_dir,
-                                                   faults=process_faults)
+                                                   faults=process_faults, vehicle=str(vehicle),
+                                                   start_at_rest=start_at_rest)
         timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES if realtime else TIMING_BASIS_PROCESSES_LOCKSTEP}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(processes.pop("wallclock"), indent=1), "utf-8")
         lockstep = {"processes": processes}
@@ -225,8 +258,10 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         origin = 0.0 if first is None else first - float(config.plant.sensor_phase_s)
     trace = read_bus_trace(log_path, origin)
     result = metrics_mod.run_metrics(record, trace, controller=controller, track=track,
-                                     speed_kmh=speed, duration_s=duration, seed=seed,
-                                     settle_s=settle, **timing_kwargs)
+                                     speed_kmh=speed, duration_s=on_track, seed=seed,
+                                     settle_s=settle, window=window, **timing_kwargs)
+    result["vehicle"] = vehicle_params.name
+    result["simulated_s"] = round(duration, 9)
     result["bus"] = bus
     if tap is not None and hasattr(tap, "faults"):
         from hil.faults import fault_report  # noqa: PLC0415
@@ -249,7 +284,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
 
 
 def _run_virtual(config, controller: str, track_obj, speed: float, duration: float, seed: int,
-                 channel: str | None, log_path: Path, tap: Tap | None):
+                 channel: str | None, log_path: Path, tap: Tap | None, vehicle, start_at_rest: bool = True):
     from firmware_py.runtime import ControllerCore  # noqa: PLC0415
     from firmware_py.scheduler import FrameTrigger  # noqa: PLC0415
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
@@ -258,8 +293,9 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
     active = controller in ACTIVE_CONTROLLERS
     # The vehicle's mode switch requests the controller under test (SUSP_MODE_REQ every 100 ms).
     mode = ControlMode.from_cli(controller) if active else ControlMode.SAFE
-    plant = VehiclePlant(config, track_obj, speed, seed, damper=plant_damper_for(controller),
-                         record_hz=RECORD_HZ, mode_request=mode, fixed_current_A=fixed_current_of(controller))
+    plant = VehiclePlant(vehicle, track_obj, speed, seed, damper=plant_damper_for(controller),
+                         record_hz=RECORD_HZ, mode_request=int(mode), fixed_current_A=fixed_current_of(controller),
+                         start_at_rest=start_at_rest)
     trigger = None
     if active:
         core = ControllerCore(config, mode=mode)

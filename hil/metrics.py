@@ -1,8 +1,11 @@
 """Ride and handling metrics of THEORY.md §9, as pure functions of sampled arrays.
 
-Every function takes the evaluated window only (the caller cuts the settling time off, see
-``window``), except the ISO weighting, which filters the whole record and evaluates the r.m.s.
-after the settling time so the filter's start-up transient is not counted.
+Every function takes the evaluated window only (the caller cuts it out, see ``window``), except
+the ISO weighting, which filters the whole record and evaluates the r.m.s. over the window only,
+so the filter's start-up transient is not counted. ``metrics.json`` states its window
+(``window``: start, end and why there): the run starts with the vehicle at rest before the
+track, and the window opens when the vehicle is on the track and has settled; nothing of the
+controller's start is skipped by a hidden offset.
 """
 from __future__ import annotations
 
@@ -30,6 +33,14 @@ def window(t: np.ndarray, settle_s: float) -> slice:
     start = int(np.searchsorted(t, t[0] + settle_s - 1e-12, side="left"))
     if start >= len(t):
         raise ValueError(f"record of {t[-1] - t[0]:.3f} s is shorter than the settling time {settle_s} s")
+    return slice(start, len(t))
+
+
+def window_from(t: np.ndarray, start_s: float) -> slice:
+    """Index slice of the samples at or after simulation time ``start_s``."""
+    start = int(np.searchsorted(t, start_s - 1e-12, side="left"))
+    if start >= len(t):
+        raise ValueError(f"the metrics window starts at {start_s:.3f} s, after the record's end {t[-1]:.3f} s")
     return slice(start, len(t))
 
 
@@ -158,13 +169,19 @@ def sensor_to_command_latency_s(sensor_t: np.ndarray, cmd_t: np.ndarray) -> np.n
 
 def run_metrics(record, trace, *, controller: str, track: str, speed_kmh: float, duration_s: float,
                 seed: int, settle_s: float, timing_basis: str, cycle_lateness_s=None,
-                overruns: int | None = None) -> dict:
+                overruns: int | None = None, window: dict | None = None) -> dict:
     """metrics.json for one run. ``record`` is a ``hil.record.RunRecord``, ``trace`` a
     ``hil.record.BusTrace``; ``cycle_lateness_s`` the per-cycle start lateness the trigger
-    reported (lockstep: simulation time), else the SUSP_STATUS CycleLatenessMax is used."""
-    w = window(record.t, settle_s)
+    reported (lockstep: simulation time), else the SUSP_STATUS CycleLatenessMax is used.
+    ``window``: {start_s, reason, ...} of what is scored (``hil.harness.metrics_window``);
+    without it, everything after ``settle_s`` from the record's start."""
+    if window is None:
+        window = {"start_s": float(record.t[0]) + settle_s,
+                  "reason": f"everything after the first {settle_s:g} s of the record"}
+    w = window_from(record.t, float(window["start_s"]))
     dt = 1.0 / record.fs_hz
     t_start, t_end = float(record.t[w][0]), float(record.t[-1]) + dt
+    iso_skip_s = t_start - float(record.t[0])
 
     dtl = [dynamic_tire_load_rms(record.tire_force_N[w, i], record.tire_static_N[i]) / 1000.0
            for i in range(4)]
@@ -186,13 +203,15 @@ def run_metrics(record, trace, *, controller: str, track: str, speed_kmh: float,
         "duration_s": duration_s,
         "seed": seed,
         "settle_s": settle_s,
+        "window": {"end_s": t_end, **window, "start_s": t_start},
+        "simulated_s": float(record.t[-1]) + dt,
         "evaluated_s": t_end - t_start,
         "sample_rate_hz": record.fs_hz,
         "heave_rms": rms(record.heave_acc[w]),
         "pitch_rms": rms(record.pitch_acc[w]),
         "roll_rms": rms(record.roll_acc[w]),
-        "aw_cg": weighted_triplet(record.sf_cg, record.fs_hz, settle_s),
-        "aw_seat": weighted_triplet(record.sf_seat, record.fs_hz, settle_s),
+        "aw_cg": weighted_triplet(record.sf_cg, record.fs_hz, iso_skip_s),
+        "aw_seat": weighted_triplet(record.sf_seat, record.fs_hz, iso_skip_s),
         "seat_position_m": list(record.seat_position_m),
         "dtl_rms_kN": dict(zip(CORNERS, dtl)),
         "dtl_rms_max_kN": max(dtl),
@@ -212,7 +231,8 @@ def run_metrics(record, trace, *, controller: str, track: str, speed_kmh: float,
         "states": state_shares(states_t, states_s, t_start, t_end),
         "frames": {"total": trace.total_frames, "per_id": trace.frames_per_id},
         "definitions": {
-            "window": f"metrics over t >= {settle_s} s (settling time excluded; ISO filters run over the whole record)",
+            "window": "metrics over window.start_s <= t < window.end_s (window.reason says why there; "
+                      "ISO filters run over the whole record)",
             "heave_rms": "r.m.s. of body heave acceleration at the CG [m/s^2]",
             "pitch_rms, roll_rms": "r.m.s. of body angular acceleration [rad/s^2]",
             "aw_cg, aw_seat": "ISO 2631-1:1997 weighted r.m.s. of the specific force in body axes [m/s^2]: "

@@ -285,7 +285,8 @@ class _KillRestart(threading.Thread):
 
 def run_separate_processes(config, controller: str, track: str, speed_kmh: float, duration_s: float,
                            seed: int, *, bus: str, channel: str | None, realtime: bool,
-                           log_path: Path, out_dir: Path, faults=()) -> tuple[RunRecord, dict]:
+                           log_path: Path, out_dir: Path, faults=(), vehicle: str = "nominal",
+                           start_at_rest: bool = True) -> tuple[RunRecord, dict]:
     """One run; returns the plant's record and what the processes reported (``info``; its
     ``wallclock`` part holds the figures that differ from run to run). ``faults``: FaultSpecs of
     the kinds that act on processes (``kill-restart``); their events are ``info["kill_restart"]``."""
@@ -300,7 +301,8 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
                  "--track", track, "--speed-kmh", repr(speed_kmh), "--duration", repr(duration_s),
                  "--seed", str(seed), "--damper", PLANT_DAMPER[controller],
                  "--realtime" if realtime else "--lockstep", "--lockstep-timeout", repr(LOCKSTEP_TIMEOUT_S),
-                 "--metrics-out", str(npz_path), *config_args]
+                 "--metrics-out", str(npz_path), "--vehicle", str(vehicle),
+                 *([] if start_at_rest else ["--at-speed"])]
     if active:
         plant_cmd += ["--mode-req", MODE_REQ[controller]]
     ctrl_cmd = [sys.executable, "-m", "firmware_py", "run", "--interface", bus, "--channel", channel,

@@ -1,18 +1,26 @@
-"""``python -m plant_sim tracks | modes | calibrate | run | damper-dyno``."""
+"""``python -m plant_sim tracks | modes | calibrate | run | damper-dyno``.
+
+The plant is the vehicle as built: ``--vehicle nominal | mismatch | FILE.toml`` (plant_sim/data,
+plant_sim/params.py); it reads nothing of the controller. Exit codes: 0 done, 2 bad input (one
+line on stderr naming the fix)."""
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import socket
 import sys
 import time
 from pathlib import Path
 
-from firmware_py.codec import DAMPER_CMD
-from firmware_py.config import ConfigError, load_config
-from firmware_py.types import ControlMode
+from plant_sim import codec
+from plant_sim.params import DEFAULT_VEHICLE, PRESETS, load_vehicle
 
 CYCLE_S = 0.01
+DAMPER_CMD = codec.frame_id("DAMPER_CMD")
+# The socket buffer the plant asks for: the controller's commands must not be dropped while it
+# integrates (4 MiB, as the controller's own bus).
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
 def _cmd_tracks(args) -> int:
@@ -33,7 +41,7 @@ def _cmd_tracks(args) -> int:
 
 def _cmd_modes(args) -> int:
     from plant_sim.modes import natural_frequencies  # noqa: PLC0415
-    freqs = natural_frequencies(load_config(args.config))
+    freqs = natural_frequencies(load_vehicle(args.vehicle))
     if args.json:
         print(json.dumps(freqs, indent=2))
     else:
@@ -45,7 +53,7 @@ def _cmd_modes(args) -> int:
 
 def _cmd_calibrate(args) -> int:
     from plant_sim.calibrate import calibrate  # noqa: PLC0415
-    print(json.dumps(calibrate(load_config(args.config)), indent=2))
+    print(json.dumps(calibrate(load_vehicle(args.vehicle)), indent=2))
     return 0
 
 
@@ -57,14 +65,45 @@ def _cmd_damper_dyno(args) -> int:
     return 0
 
 
+# linux/socket.h and linux/in.h (not every Python exposes them)
+SO_RCVBUFFORCE = 33
+IP_MULTICAST_ALL = 49
+
+
+def _bus_socket(bus):
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket):
+        return sock
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    return sock if isinstance(sock, socket.socket) else None
+
+
+def set_receive_buffer(bus, size_bytes: int) -> None:
+    """On the bus's socket when it has one (socketcan, udp_multicast): SO_RCVBUFFORCE, else
+    SO_RCVBUF (capped by the system); a multicast socket hears its own group only (two HIL runs
+    on different groups of one host must not hear each other)."""
+    sock = _bus_socket(bus)
+    if sock is None:
+        return
+    if sock.family == socket.AF_INET:
+        try:
+            sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+        except OSError:
+            print("plant: cannot restrict the multicast socket to its own group", file=sys.stderr)
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size_bytes)
+            return
+        except OSError:
+            continue
+
+
 def _open_bus(args, receive_buffer_bytes: int):
     import can  # noqa: PLC0415
-    from firmware_py.bus import set_receive_buffer  # noqa: PLC0415
     kwargs = {"interface": args.interface, "channel": args.channel}
     if args.interface == "udp_multicast":
         kwargs["receive_own_messages"] = False
     bus = can.Bus(**kwargs)
-    # the controller's commands must not be dropped while the plant integrates
     set_receive_buffer(bus, receive_buffer_bytes)
     return bus
 
@@ -75,12 +114,11 @@ def _warm_up(plant) -> float:
     Returns the wall seconds it took."""
     import copy  # noqa: PLC0415
     import can  # noqa: PLC0415
-    from firmware_py.codec import FrameEncoder  # noqa: PLC0415
     started = time.monotonic()
     scratch = copy.deepcopy(plant)
     for k in range(3):
         scratch.sensor_frames(k * CYCLE_S)
-    frame_id, data = FrameEncoder().encode("DAMPER_CMD", {f"Current_{c}": 1.0 for c in ("FL", "FR", "RL", "RR")})
+    frame_id, data = codec.VehicleEncoder().encode("DAMPER_CMD", {f"Current_{c}": 1.0 for c in ("FL", "FR", "RL", "RR")})
     scratch.on_frame(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), t_s=3 * CYCLE_S)
     scratch.advance(5 * CYCLE_S)
     return time.monotonic() - started
@@ -96,14 +134,16 @@ def _drain(bus) -> int:
 def _cmd_run(args) -> int:
     from plant_sim.tracks import make_track  # noqa: PLC0415
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
-    config = load_config(args.config)
+    vehicle = load_vehicle(args.vehicle)
     track = make_track(args.track, args.seed, args.speed_kmh)
-    plant = VehiclePlant(config, track, track.speed_kmh, args.seed, damper=args.damper,
-                         mode_request=ControlMode[args.mode_req])
-    duration = args.duration if args.duration is not None else track.default_duration_s()
+    plant = VehiclePlant(vehicle, track, track.speed_kmh, args.seed, damper=args.damper,
+                         mode_request=codec.mode_request_value(args.mode_req),
+                         start_at_rest=not args.at_speed)
+    duration = args.duration if args.duration is not None else (
+        plant.drive.track_reached_s + track.default_duration_s())
     n_cycles = int(math.floor(duration / CYCLE_S + 1e-9))
     warm_s = _warm_up(plant)
-    bus = _open_bus(args, config.bus.receive_buffer_bytes)
+    bus = _open_bus(args, RECEIVE_BUFFER_BYTES)
     try:
         stale = _drain(bus)   # e.g. a clock-driven controller's commands sent before we started
         if args.realtime:
@@ -168,7 +208,7 @@ def _run_lockstep(plant, bus, n_cycles: int, timeout_s: float) -> dict:
 def _run_realtime(plant, bus, n_cycles: int) -> dict:
     """Paced by the wall clock: simulation time = wall time since start; commands act from the
     simulation time they were received at. Returns how late the sensor sets left."""
-    phase = plant.config.plant.sensor_phase_s
+    phase = plant.vehicle.sensors.sensor_phase_s
     lateness = []
     start = time.monotonic()
     for k in range(n_cycles):
@@ -196,22 +236,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="verb", required=True)
     p = sub.add_parser("tracks", help="list the test tracks")
     p.add_argument("--json", action="store_true")
+    vehicle_help = f"the vehicle as built: {' | '.join(PRESETS)} or a TOML file (default {DEFAULT_VEHICLE})"
     p = sub.add_parser("modes", help="undamped natural frequencies of the linearised plant")
-    p.add_argument("--config")
+    p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
     p.add_argument("--json", action="store_true")
     p = sub.add_parser("calibrate", help="fit spring, tire and inertias to the reference frequencies")
-    p.add_argument("--config")
+    p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
     p = sub.add_parser("run", help="the plant as its own process on a CAN bus")
-    p.add_argument("--config")
+    p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
     p.add_argument("--interface", required=True, choices=("udp_multicast", "socketcan", "virtual"))
     p.add_argument("--channel", required=True)
     p.add_argument("--track", required=True)
     p.add_argument("--speed-kmh", type=float)
-    p.add_argument("--duration", type=float)
+    p.add_argument("--duration", type=float, help="simulated seconds from rest (default: the run-up "
+                   "plus the track's duration)")
+    p.add_argument("--at-speed", action="store_true",
+                   help="start at speed on the track's start instead of at rest before it")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--damper", default="semi-active",
                    choices=("semi-active", "passive", "passive-ride", "passive-handling"))
-    p.add_argument("--mode-req", default="SKYHOOK_RA", choices=[m.name for m in ControlMode])
+    p.add_argument("--mode-req", default="SKYHOOK_RA", choices=codec.mode_request_names())
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--lockstep", action="store_true", help="one step per DAMPER_CMD (default)")
     pace.add_argument("--realtime", action="store_true", help="paced by the wall clock")
@@ -231,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                 "damper-dyno": _cmd_damper_dyno}
     try:
         return handlers[args.verb](args)
-    except (ConfigError, ValueError) as exc:
+    except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

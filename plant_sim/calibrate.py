@@ -13,27 +13,26 @@ import dataclasses
 import numpy as np
 import scipy.optimize
 
-from firmware_py.config import Config
-
 from plant_sim.modes import natural_frequencies
+from plant_sim.params import VehicleParams
 
 TARGETS_HZ = {"heave_hz": 0.94, "pitch_hz": 0.87, "roll_hz": 1.33, "wheel_hop_hz": 8.95}
 
 
-def _with(config: Config, k: float, kt: float, ixx: float, iyy: float) -> Config:
+def _with(config: VehicleParams, k: float, kt: float, ixx: float, iyy: float) -> VehicleParams:
     susp = dataclasses.replace(config.suspension, spring_rate_wheel_front_N_per_m=k,
                                spring_rate_wheel_rear_N_per_m=k, tire_stiffness_N_per_m=kt)
     veh = dataclasses.replace(config.vehicle, inertia_xx_kg_m2=ixx, inertia_yy_kg_m2=iyy)
     return dataclasses.replace(config, suspension=susp, vehicle=veh)
 
 
-def _frequencies(config: Config) -> np.ndarray:
+def _frequencies(config: VehicleParams) -> np.ndarray:
     f = natural_frequencies(config)
     # the in-phase wheel-hop modes are the two lowest (the anti-roll bars stiffen the others)
     return np.array([f["heave_hz"], f["pitch_hz"], f["roll_hz"], float(np.mean(f["wheel_hop_hz"][:2]))])
 
 
-def calibrate(config: Config) -> dict:
+def calibrate(config: VehicleParams) -> dict:
     target = np.array(list(TARGETS_HZ.values()))
     s, v = config.suspension, config.vehicle
     x0 = np.log([s.spring_rate_wheel_front_N_per_m, s.tire_stiffness_N_per_m, v.inertia_xx_kg_m2, v.inertia_yy_kg_m2])

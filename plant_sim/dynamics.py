@@ -15,7 +15,7 @@ level, see ``NEWTON_STEPS``). The corner forces therefore act at the linkage's t
 contact for the current travel, with their exact lever arms, and the energy is a function of q.
 
 Kinetic energy T = 1/2 qdot' M(w) qdot: the body rotates about the instantaneous roll axis with
-the effective inertias of THEORY.md §4 (``firmware_py.kinematics.rollaxis``, recomputed here from
+the effective inertias of THEORY.md §4 (the roll-axis frame, recomputed here from
 the current roll centres at every evaluation), i.e. with the RA velocities
     zdot_RA = zdot + o_y phidot - o_x thetadot, phidot_RA = ex . omega, thetadot_RA = ey . omega,
 T_body = 1/2 (m zdot_RA^2 + I_RA,xx phidot_RA^2 + I_RA,yy thetadot_RA^2), wheels 1/2 m_w z1dot^2.
@@ -27,8 +27,9 @@ splines' own slopes dTC/dw and dIC/dw (so it is the derivative of the very M the
 
 Dampers: force along the strut opposing the strut velocity: the plant's own semi-active valve
 damper (``plant_sim.damper``: non-linear valve per flow direction, series compliance, friction;
-its valve force is a state), linear, or the degressive passive damper. Valve current (the pilot
-stage after the dead time): current_delivered'' = wn^2 (I_cmd - I) - 2 wn I'  (zeta = 1).
+its valve force is a state), linear, or the degressive passive damper, each times the as-built
+force scale P_DAMPER_SCALE. Valve current (the pilot stage after the dead time):
+current_delivered'' = wn^2 (I_cmd - I) - 2 wn I'  (zeta = 1).
 
 State x (26): q (7), qdot (7), delivered valve current (4), its rate (4), valve force (4, N).
 
@@ -71,7 +72,11 @@ P_CB_LO, P_CB_HI, P_CR_LO, P_CR_HI, P_VK_B, P_VK_R, P_REC_ENERGY, P_TRACK_X0, P_
 # per-axle uniform travel grid of the kinematics table (first node, last node, 1/step, intervals).
 P_TC0, P_IMU, P_SEAT = 37, 43, 46
 P_KIN_LO, P_KIN_HI, P_KIN_INV_STEP, P_KIN_N_INT = 49, 51, 53, 55
-N_PARAMS = 57
+# The damper as built delivers this fraction of its nominal force (every damper model); the
+# run-up from rest: longitudinal acceleration (0: constant speed from t = 0), the front
+# axle's road position at t = 0 and the time standing before driving off.
+P_DAMPER_SCALE, P_ACCEL, P_X_START, P_STANDSTILL = 57, 58, 59, 60
+N_PARAMS = 61
 
 # Packed kinematics table kin[axle, interval, :]: the cubic's 4 coefficients (highest power
 # first) of each tabulated quantity (kintables.QUANTITIES order), then the interval's first node.
@@ -106,7 +111,10 @@ N_REC = len(REC_NAMES)
 # Outputs of one evaluation (diagnostics) layout.
 D_TIRE, D_DEFL, D_TRAVEL, D_DVEL, D_DFORCE, D_STOP = 0, 4, 8, 12, 16, 20
 D_OUT, D_OY, D_OZ, D_IXX, D_IYY, D_OX, D_RC = 24, 25, 26, 27, 28, 29, 30
-N_DIAG = 31
+D_ALONG = 31   # longitudinal acceleration of the vehicle (run-up)
+N_DIAG = 32
+# A row of the road at one instant: heights (4), vertical speeds (4), longitudinal acceleration.
+ROAD_WIDTH = 9
 # xdot, diagnostics and the IMU's specific force at the end of an integration call.
 N_FINAL = N_STATE + N_DIAG + 3
 # Scratch of one evaluation, so the integration loop allocates nothing and passes no views:
@@ -127,7 +135,7 @@ NEED_TANGENTS, NO_TANGENTS = True, False
 W_KS, W_XS, W_DIAG, W_CMD, W_ROAD, W_CORNER, W_BODY = 0, 4, 5, 6, 7, 10, 14
 N_WORK_ROWS = 15
 WORK_WIDTH = 32
-assert max(N_STATE, N_DIAG, N_CORNER, N_BODY, 8) <= WORK_WIDTH
+assert max(N_STATE, N_DIAG, N_CORNER, N_BODY, ROAD_WIDTH) <= WORK_WIDTH
 
 
 def new_work() -> np.ndarray:
@@ -275,7 +283,7 @@ def _axle_rc(cw, il, ir, bw, axle, tangents):
 def _ra_mass(P, bw, cw, tangents):
     """Body mass matrix (z, phi, theta) of the roll-axis model for the two roll centres in bw;
     into bw[B_M:] (packed 00 01 02 11 12 22) and bw[B_RA:] (o_x, o_y, o_z, I_RA,xx, I_RA,yy).
-    The RA frame is that of firmware_py.kinematics.rollaxis.roll_axis_frame. With ``tangents``,
+    The RA frame is that of THEORY.md §4 (axis through both roll centres). With ``tangents``,
     also dM/dw_i into cw[i, C_DM:] (packed, dM00 = 0): the directional derivative along corner
     i's roll-centre tangent cw[i, C_DRC:] (only its own axle's roll centre moves)."""
     xf, yf, zf = bw[B_RC], bw[B_RC + 1], bw[B_RC + 2]
@@ -389,14 +397,32 @@ def mass_matrix_travel_derivatives(w, P, kin, dM):
 
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _road(t, road, P, out):
-    """Road height (out[0:4]) and vertical speed (out[4:8]) under the four wheels at time t
-    (front at x = v t, rear one wheelbase behind): cubic Hermite on the track grid (road[0]
-    heights, road[1] slopes), as tracks.Track.profile."""
+    """Road height (out[0:4]) and vertical speed (out[4:8]) under the four wheels at time t,
+    and the vehicle's longitudinal acceleration (out[8]): front axle at x = x_start + distance
+    travelled (from rest at P_ACCEL up to P_SPEED, then constant; P_ACCEL = 0: v t from x = 0),
+    rear one wheelbase behind (standing still for P_STANDSTILL first); cubic Hermite on the track grid (road[0] heights, road[1]
+    slopes), as tracks.Track.profile."""
     v = P[P_SPEED]
+    a = P[P_ACCEL]
+    travelled = v * t
+    speed = v
+    out[8] = 0.0
+    if a > 0.0:
+        t = t - P[P_STANDSTILL]
+        t_acc = v / a
+        if t <= 0.0:
+            travelled = 0.0
+            speed = 0.0
+        elif t < t_acc:
+            travelled = 0.5 * a * t * t
+            speed = a * t
+            out[8] = a
+        else:
+            travelled = 0.5 * a * t_acc * t_acc + v * (t - t_acc)
     track_x0, track_dx = P[P_TRACK_X0], P[P_TRACK_DX]
     n = road.shape[2]
     for axle in range(2):
-        x = v * t - (0.0 if axle == 0 else P[P_REAR_DELAY_X])
+        x = P[P_X_START] + travelled - (0.0 if axle == 0 else P[P_REAR_DELAY_X])
         u = (x - track_x0) / track_dx
         for side in range(2):
             i = 2 * axle + side
@@ -424,7 +450,7 @@ def _road(t, road, P, out):
                 g10 = 3 * tt * tt - 4 * tt + 1
                 g11 = 3 * tt * tt - 2 * tt
                 slope = (g00 * za - g00 * zb + g10 * ma + g11 * mb) / track_dx
-                out[4 + i] = slope * v
+                out[4 + i] = slope * speed
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -479,10 +505,11 @@ def _evaluate(x, xdot, P, kin, damper, road_now, i_cmd, diag, cw, bw):
             stop = P[P_KSTOP] * e * (1.0 + P[P_PSTOP] * e)
         vs = mr * wdot
         if mode == DAMPER_SEMI:
-            fd = x[X_VALVE_FORCE + i] + friction_force(vs, damper)
+            # the damper as built delivers P_DAMPER_SCALE of its nominal force
+            fd = (x[X_VALVE_FORCE + i] + friction_force(vs, damper)) * P[P_DAMPER_SCALE]
             xdot[X_VALVE_FORCE + i] = valve_force_rate(x[X_VALVE_FORCE + i], vs, x[14 + i], damper)
         else:
-            fd = damper_strut_force(mode, vs, P)
+            fd = damper_strut_force(mode, vs, P) * P[P_DAMPER_SCALE]
             xdot[X_VALVE_FORCE + i] = 0.0
         gi += stop - fd * mr
         cw[i, C_G] = gi
@@ -514,6 +541,11 @@ def _evaluate(x, xdot, P, kin, damper, road_now, i_cmd, diag, cw, bw):
     bw[B_Q] -= P[P_MASS] * P[P_G]
     # Roll-axis mass matrix and its exact travel derivatives (Lagrange's velocity terms).
     _body_mass(P, cw, bw, NEED_TANGENTS)
+    # Run-up: the body's d'Alembert force -m a at the CG pitches it about the roll axis, whose
+    # origin lies o_z below the CG (the wheels' share and the linkage's anti-squat neglected).
+    along = road_now[8]
+    bw[B_Q + 2] += P[P_MASS] * along * bw[B_RA + 2]
+    diag[D_ALONG] = along
     q0, q1, q2 = x[N_Q], x[N_Q + 1], x[N_Q + 2]
     mdq0 = mdq1 = mdq2 = 0.0
     for i in range(4):
@@ -619,12 +651,13 @@ def energy(x, P, kin, road, t):
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
-def _specific_force(p0, p1, p2, ox, oy, oz, zdd, pdd, tdd, pd, td, phi, th, g, out, k):
+def _specific_force(p0, p1, p2, ox, oy, oz, zdd, pdd, tdd, pd, td, phi, th, g, along, out, k):
     """Specific force at body point p (relative to the CG) in body axes: the point's acceleration
-    (RA origin fixed horizontally, vertical from the CG's) minus gravity, rotated into the body."""
+    (RA origin moving with the vehicle's longitudinal acceleration ``along``, vertical from the
+    CG's) minus gravity, rotated into the body."""
     # omega x (omega x r) with omega = (pd, td, 0)
     d0, d1, d2 = p0 - ox, p1 - oy, p2 - oz
-    ax = tdd * d2 + td * (pd * d1 - td * d0)
+    ax = along + tdd * d2 + td * (pd * d1 - td * d0)
     ay = -pdd * d2 - pd * (pd * d1 - td * d0)
     az = zdd + pdd * p1 - tdd * p0 - (pd * pd + td * td) * p2
     sp, cp, st, ct = math.sin(phi), math.cos(phi), math.sin(th), math.cos(th)
@@ -640,7 +673,8 @@ def specific_force_at(P, block, x, xd, diag, out, k):
     """Specific force at the body point P[block:block + 3] (P_IMU, P_SEAT) of state x with
     derivative xd and diagnostics diag into out[k:k + 3]."""
     _specific_force(P[block], P[block + 1], P[block + 2], diag[D_OX], diag[D_OY], diag[D_OZ],
-                    xd[N_Q], xd[N_Q + 1], xd[N_Q + 2], x[N_Q + 1], x[N_Q + 2], x[1], x[2], P[P_G], out, k)
+                    xd[N_Q], xd[N_Q + 1], xd[N_Q + 2], x[N_Q + 1], x[N_Q + 2], x[1], x[2], P[P_G],
+                    diag[D_ALONG], out, k)
 
 
 @njit(cache=True, error_model="numpy", _nrt=False)
@@ -694,7 +728,7 @@ def integrate(x, t0, n_steps, h, P, kin, damper, road, cmd_times, cmd_values, cm
             break
         for j in range(N_STATE):
             x[j] += h / 6.0 * (ks[0, j] + 2.0 * ks[1, j] + 2.0 * ks[2, j] + ks[3, j])
-        for j in range(8):
+        for j in range(ROAD_WIDTH):
             road_at[0, j] = road_at[2, j]
     # The evaluation at the end state serves the sensors: xdot, diagnostics, specific force at the IMU.
     for j in range(N_STATE):
@@ -720,7 +754,7 @@ def _record(rec, row, t, x, ks, diag, i_cmd, P, kin, road_at, record_energy, cw,
     zdd, pdd, tdd = xd[N_Q], xd[N_Q + 1], xd[N_Q + 2]
     pd, td = x[N_Q + 1], x[N_Q + 2]
     r = rec[row]
-    _specific_force(0.0, 0.0, 0.0, ox, oy, oz, zdd, pdd, tdd, pd, td, x[1], x[2], g, r, 10)
+    _specific_force(0.0, 0.0, 0.0, ox, oy, oz, zdd, pdd, tdd, pd, td, x[1], x[2], g, diag[D_ALONG], r, 10)
     specific_force_at(P, P_SEAT, x, xd, diag, r, 13)
     specific_force_at(P, P_IMU, x, xd, diag, r, 16)
     for i in range(4):

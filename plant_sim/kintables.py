@@ -1,7 +1,8 @@
-"""Per-wheel kinematics of the plant: the direct linkage solver, tabulated once at start-up.
+"""Per-wheel kinematics of the plant: its closed-form linkage (``plant_sim.kinematics``),
+tabulated once at start-up.
 
 Every per-wheel quantity depends on that wheel's own strut deflection only, so each axle's left
-corner is solved with ``firmware_py.kinematics.linkage.solve_corner`` at strut deflections
+corner is solved with ``plant_sim.kinematics.solve`` at strut deflections
 ``TABLE_STEP_M`` (0.25 mm) apart over the whole possible stroke (free stroke plus end-stop
 margin), and interpolated with not-a-knot cubic splines *in wheel travel* w (bump +), the plant's
 coordinate (re-sampled on a uniform 0.25 mm travel grid for an O(1) lookup). Tabulated: strut deflection s(w), tire contact TC_x(w), TC_y(w) (TC_z = TC_z0 + w
@@ -16,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from firmware_py.kinematics.geometry import AxleGeometry, GeometryConfig
-from firmware_py.kinematics.linkage import solve_corner
+from plant_sim import kinematics
+from plant_sim.params import Axle, Geometry
 
 TABLE_STEP_M = 0.25e-3
 QUANTITIES = ("s", "tc_x", "tc_y", "ic_y", "ic_z")
@@ -38,32 +39,30 @@ class AxleTable:
     travel_at_rebound_stop: float  # w where the strut reaches -free_stroke_rebound_m
 
 
-def _samples(axle: AxleGeometry) -> np.ndarray:
+def _samples(axle: Axle) -> np.ndarray:
     lo, hi = axle.deflection_min_m, axle.deflection_max_m
     n = int(np.ceil((hi - lo) / TABLE_STEP_M)) + 1
     return np.linspace(lo, hi, n)
 
 
-def build_axle_table(axle: AxleGeometry) -> AxleTable:
+def build_axle_table(axle: Axle) -> AxleTable:
     defl = _samples(axle)
-    poses = [solve_corner(axle, float(s), +1) for s in defl]
-    tc_z0 = solve_corner(axle, 0.0, +1).TC[2]
-    travel = np.array([p.TC[2] - tc_z0 for p in poses])
+    poses = kinematics.solve(axle, defl)
+    design = kinematics.solve(axle, [0.0]).TC[0]
+    travel = poses.TC[:, 2] - design[2]
     if np.any(np.diff(travel) <= 0.0):
         raise ValueError("wheel travel is not monotonic in strut deflection: the linkage folds over")
-    values = np.array([defl, [p.TC[0] for p in poses], [p.TC[1] for p in poses],
-                       [p.IC[1] for p in poses], [p.IC[2] for p in poses]])
+    values = np.array([defl, poses.TC[:, 0], poses.TC[:, 1], poses.IC[:, 1], poses.IC[:, 2]])
     n_uniform = int(np.ceil((travel[-1] - travel[0]) / UNIFORM_STEP_M)) + 1
     uniform = np.linspace(travel[0], travel[-1], n_uniform)
     coef = np.stack([CubicSpline(uniform, CubicSpline(travel, v)(uniform)).c for v in values])
-    design = solve_corner(axle, 0.0, +1).TC
     to_travel = CubicSpline(defl, travel)
-    return AxleTable(travel_nodes=uniform, coef=np.ascontiguousarray(coef), tc_design=tuple(design),
+    return AxleTable(travel_nodes=uniform, coef=np.ascontiguousarray(coef), tc_design=tuple(float(x) for x in design),
                      travel_at_bump_stop=float(to_travel(axle.free_stroke_bump_m)),
                      travel_at_rebound_stop=float(to_travel(-axle.free_stroke_rebound_m)))
 
 
-def build_tables(geometry: GeometryConfig) -> tuple[AxleTable, AxleTable]:
+def build_tables(geometry: Geometry) -> tuple[AxleTable, AxleTable]:
     return build_axle_table(geometry.front), build_axle_table(geometry.rear)
 
 

@@ -13,9 +13,8 @@ import math
 import numpy as np
 import scipy.linalg
 
-from firmware_py.config import Config
-
 from plant_sim import dynamics as dyn
+from plant_sim.params import VehicleParams
 from plant_sim.tracks import Track
 
 # Positions are perturbed by this much (m or rad): far inside the linear range, far above rounding.
@@ -27,12 +26,12 @@ def _flat_track() -> Track:
     return Track("flat", 0.0, 1.0, z, z, 3.0, 1.0, "flat road")
 
 
-def linearised_stiffness(config: Config) -> tuple[np.ndarray, np.ndarray]:
+def linearised_stiffness(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     """(A, M_kin): A = d qddot / dq (7 x 7) at the equilibrium, and the kinetic-energy weights
     used to classify modes (diagonal of the mass matrix)."""
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415 (vehicle imports this module's users)
 
-    plant = VehiclePlant(config, _flat_track(), speed_kmh=0.0, damper="none", record_hz=0.0)
+    plant = VehiclePlant(vehicle, _flat_track(), speed_kmh=0.0, damper="none", record_hz=0.0, start_at_rest=False)
     plant.params[dyn.P_CT] = 0.0
     x0 = plant.state.copy()
     args = plant._kernel_args()
@@ -51,15 +50,15 @@ def linearised_stiffness(config: Config) -> tuple[np.ndarray, np.ndarray]:
     M = np.zeros((3, 3))
     ra = np.zeros(5)
     dyn._mass_matrix_at(np.zeros(4), args[0], args[1], M, ra)
-    v = config.vehicle
+    v = vehicle.vehicle
     weights = np.array([M[0, 0], M[1, 1], M[2, 2], v.mass_wheel_front_kg, v.mass_wheel_front_kg,
                         v.mass_wheel_rear_kg, v.mass_wheel_rear_kg])
     return A, weights
 
 
-def natural_frequencies(config: Config) -> dict:
+def natural_frequencies(vehicle: VehicleParams) -> dict:
     """{heave_hz, pitch_hz, roll_hz, wheel_hop_hz (list of 4, ascending), all_hz}."""
-    A, weights = linearised_stiffness(config)
+    A, weights = linearised_stiffness(vehicle)
     eigvals, vecs = scipy.linalg.eig(-A)
     omega2 = eigvals.real
     if np.any(omega2 <= 0.0):

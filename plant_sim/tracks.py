@@ -15,7 +15,7 @@ effective road height; the two-point follower and Schmeitz's tandem elliptical c
 refinements, which also shape the response to single steps). A sinusoid of wavelength λ passes
 with gain |sin(π L / λ) / (π L / λ)|: long waves unchanged (0.98 at λ = 10 L), zero at λ = L. The
 rear axle reads the same effective profile one wheelbase later (the vehicle does the delay).
-``make_track`` applies the configured contact length unless told otherwise.
+``make_track`` applies the nominal vehicle's contact length unless told otherwise.
 
 ISO 5008's smooth and rough tracks are not public: they are synthesised as ISO 8608 random roads
 (displacement PSD G(n) = G(n0) (n / n0)^-2, n0 = 0.1 cycle/m) of a stated class, with a
@@ -345,15 +345,15 @@ TRACKS: dict[str, TrackSpec] = _specs()
 
 @functools.lru_cache(maxsize=1)
 def default_contact_length_m() -> float:
-    """``suspension.tire_contact_length_m`` of the shipped configuration."""
-    from firmware_py.config import load_config  # noqa: PLC0415  (config is heavy; tracks load without it)
-    return float(load_config().suspension.tire_contact_length_m)
+    """``suspension.tire_contact_length_m`` of the nominal vehicle (plant_sim/data/nominal.toml)."""
+    from plant_sim.params import load_vehicle  # noqa: PLC0415
+    return float(load_vehicle().suspension.tire_contact_length_m)
 
 
 def make_track(name: str, seed: int = 0, speed_kmh: float | None = None,
                contact_length_m: float | None = None) -> Track:
     """The named track, reproducible from ``seed``; ``speed_kmh`` defaults to the track's own.
-    The profile is enveloped by the tire contact length (default: the shipped configuration's
+    The profile is enveloped by the tire contact length (default: the nominal vehicle's
     ``suspension.tire_contact_length_m``; 0 gives the road itself)."""
     try:
         spec = TRACKS[name]

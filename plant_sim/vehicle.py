@@ -1,9 +1,12 @@
 """The full-vehicle plant: body on the roll axis, four wheels on the linkage, dampers with their
 actuators, unilateral tires, end stops, and the vehicle's sensors and damper drivers on CAN.
 
-``VehiclePlant`` integrates ``plant_sim.dynamics`` at the fixed step ``plant.step_hz`` (RK4),
-deterministic for a given seed. Time is simulation time in seconds from the start (t = 0 at the
-static equilibrium on the flat lead-in of the track).
+``VehiclePlant`` integrates ``plant_sim.dynamics`` at the fixed step ``sensors.step_hz`` (RK4),
+deterministic for a given seed. The vehicle is the one as built (``plant_sim.params``), never the
+controller's configuration. Time is simulation time in seconds from the start: t = 0 at rest, in
+static equilibrium on flat ground before the track; the vehicle accelerates to the run's speed,
+drives on flat ground, and onto the track over its ramp (``DriveProfile``).
+With ``start_at_rest=False`` it starts at the track's start at speed instead (unit studies).
 """
 from __future__ import annotations
 
@@ -11,17 +14,23 @@ import bisect
 import math
 from dataclasses import dataclass
 
+from pathlib import Path
+
 import can
 import numpy as np
+import scipy.optimize
 
-from firmware_py.codec import DAMPER_CMD, E2EReceiver, FrameDecoder, FrameEncoder
-from firmware_py.config import Config
-from firmware_py.types import ControlMode
-
+from plant_sim import codec
 from plant_sim import dynamics as dyn
 from plant_sim.damper import PlantDamper, load_plant_damper
 from plant_sim.kintables import Q_S, build_tables, evaluate, pack_for_kernel
-from plant_sim.tracks import Track
+from plant_sim.params import VehicleParams, load_vehicle
+from plant_sim.tracks import FADE_IN_M, Track
+
+DAMPER_CMD = codec.frame_id("DAMPER_CMD")
+MODE_REQUEST_DEFAULT = codec.mode_request_value("SKYHOOK_RA")
+# The static equilibrium is solved to this residual acceleration (m/s^2, rad/s^2).
+EQUILIBRIUM_TOLERANCE = 1e-10
 
 CORNERS = ("fl", "fr", "rl", "rr")
 DAMPER_MODELS = ("semi-active", "passive", "passive-ride", "passive-handling", "none")
@@ -94,6 +103,63 @@ class DegressivePassiveDamper:
 
 def _command_time(item) -> float:
     return item[0]
+
+
+@dataclass(frozen=True)
+class DriveProfile:
+    """Start at rest, stand ``standstill_s``, accelerate at ``acceleration`` to ``speed``, keep it
+    ``lead_s`` on flat ground, then the front axle reaches the track (x = 0), whose first
+    ``ramp_m`` are the ramp from flat to the full profile. ``acceleration`` 0: at speed on the
+    track's start from t = 0."""
+    speed_m_per_s: float
+    acceleration_m_per_s2: float
+    lead_s: float
+    wheelbase_m: float
+    standstill_s: float = 0.0
+    ramp_m: float = FADE_IN_M
+
+    @property
+    def accelerating_s(self) -> float:
+        a, v = self.acceleration_m_per_s2, self.speed_m_per_s
+        return v / a if a > 0.0 else 0.0
+
+    @property
+    def start_x_m(self) -> float:
+        """The front axle's road position at t = 0 (the track starts at 0)."""
+        a, v = self.acceleration_m_per_s2, self.speed_m_per_s
+        if a <= 0.0:
+            return 0.0
+        return -(0.5 * v * v / a + v * self.lead_s)
+
+    def time_at(self, x_front_m: float) -> float:
+        """When the front axle reaches road position x (inf if never)."""
+        a, v = self.acceleration_m_per_s2, self.speed_m_per_s
+        distance = x_front_m - self.start_x_m
+        if distance <= 0.0:
+            return 0.0
+        if a > 0.0:
+            d_acc = 0.5 * v * v / a
+            if distance <= d_acc:
+                return self.standstill_s + math.sqrt(2.0 * distance / a)
+            return self.standstill_s + self.accelerating_s + (distance - d_acc) / v if v > 0 else math.inf
+        return distance / v if v > 0 else math.inf
+
+    @property
+    def track_reached_s(self) -> float:
+        """The front axle at the start of the track."""
+        return self.time_at(0.0)
+
+    @property
+    def on_track_s(self) -> float:
+        """Both axles past the ramp: the whole vehicle on the full track profile."""
+        return self.time_at(self.ramp_m + self.wheelbase_m)
+
+
+def drive_profile(vehicle: VehicleParams, speed_kmh: float, start_at_rest: bool = True) -> DriveProfile:
+    d = vehicle.drive
+    return DriveProfile(float(speed_kmh) / 3.6, d.acceleration_m_per_s2 if start_at_rest else 0.0,
+                        d.lead_s if start_at_rest else 0.0, vehicle.wheelbase_m,
+                        d.standstill_s if start_at_rest else 0.0)
 
 
 def actuator_natural_frequency_rad_s(bandwidth_hz: float) -> float:
@@ -172,44 +238,55 @@ class VehiclePlant:
     ``fixed_current_A``: its drivers hold this current from the start, whatever the bus says
     (a constant setting, the "best fixed" baseline)."""
 
-    def __init__(self, config: Config, track: Track, speed_kmh: float | None = None, seed: int = 0,
-                 damper: str = "semi-active", record_hz: float = 500.0, mode_request: ControlMode = ControlMode.SKYHOOK_RA,
-                 command_timeout: bool = True, record_energy: bool = False,
+    def __init__(self, vehicle: VehicleParams | str | Path, track: Track, speed_kmh: float | None = None,
+                 seed: int = 0, damper: str = "semi-active", record_hz: float = 500.0,
+                 mode_request: int = MODE_REQUEST_DEFAULT, command_timeout: bool = True,
+                 record_energy: bool = False, start_at_rest: bool = True,
                  plant_damper: PlantDamper | None = None, fixed_current_A: float | None = None):
         if damper not in DAMPER_MODELS:
             raise ValueError(f"damper must be one of {DAMPER_MODELS}, not {damper!r}")
-        if config.geometry is None:
-            raise ValueError("the configuration has no [geometry] section (firmware_py.kinematics missing)")
-        # The tire sees the road through its own contact patch: the configured contact length
+        if isinstance(vehicle, (str, Path)):
+            vehicle = load_vehicle(vehicle)
+        if not isinstance(vehicle, VehicleParams):
+            raise TypeError("VehiclePlant takes the vehicle as built (plant_sim.params.load_vehicle, or a "
+                            f"preset name), not {type(vehicle).__name__}")
+        # The tire sees the road through its own contact patch: the vehicle's contact length
         # decides the enveloping, whatever length the track was made with.
-        track = track.enveloped(config.suspension.tire_contact_length_m)
-        self.config, self.track, self.damper_model = config, track, damper
+        track = track.enveloped(vehicle.suspension.tire_contact_length_m)
+        self.vehicle, self.track, self.damper_model = vehicle, track, damper
         self.speed_kmh = track.speed_kmh if speed_kmh is None else float(speed_kmh)
         self.seed = int(seed)
-        self.mode_request = ControlMode(mode_request)
+        self.mode_request = int(mode_request)
         self.command_timeout = command_timeout
-        v, s, d, pc = config.vehicle, config.suspension, config.damper, config.plant
-        self.step_s = 1.0 / pc.step_hz
-        self.tables = build_tables(config.geometry)
+        v, s, d, sens = vehicle.vehicle, vehicle.suspension, vehicle.damper, vehicle.sensors
+        self.drive = drive_profile(vehicle, self.speed_kmh, start_at_rest)
+        self.step_s = 1.0 / sens.step_hz
+        self.tables = build_tables(vehicle.geometry)
         front, rear = self.tables
         self.tc_design = np.array([front.tc_design, rear.tc_design])
         x_f, x_r = front.tc_design[0], rear.tc_design[0]
         wheelbase = x_f - x_r
         g = v.gravity_m_per_s2
-        # Static corner loads on the springs from the moment balance about the CG.
-        spring_load = (v.mass_body_kg * g * (-x_r) / wheelbase / 2.0, v.mass_body_kg * g * x_f / wheelbase / 2.0)
+        # The springs are preloaded so that a body of the preload mass rests at the design
+        # position (moment balance about the CG); a heavier one sags.
+        m_pre = vehicle.spring_preload_mass_kg()
+        spring_load = (m_pre * g * (-x_r) / wheelbase / 2.0, m_pre * g * x_f / wheelbase / 2.0)
         wheel_mass = (v.mass_wheel_front_kg, v.mass_wheel_rear_kg)
         mr_design = tuple(evaluate(t, Q_S, 0.0)[1] for t in self.tables)
         k_wheel = (s.spring_rate_wheel_front_N_per_m, s.spring_rate_wheel_rear_N_per_m)
         k_strut = tuple(k / (mr * mr) for k, mr in zip(k_wheel, mr_design))
         spring_preload = tuple(f / (ks * mr) for f, ks, mr in zip(spring_load, k_strut, mr_design))
-        tire_static = tuple(f + m * g for f, m in zip(spring_load, wheel_mass))
+        tire_static = vehicle.design_tire_loads_N()
         self.static_tire_load = np.array([tire_static[0], tire_static[0], tire_static[1], tire_static[1]])
         self.plant_damper = load_plant_damper() if plant_damper is None else plant_damper
         pdamp = self.plant_damper
+        tire_deflection = vehicle.tire_design_deflections_m()
         mr0 = d.motion_ratio
         kt = s.tire_stiffness_N_per_m
-        k_eff = k_wheel[0] * kt / (k_wheel[0] + kt)
+        # The passive dampers are parts tuned for the design vehicle (preload mass, the tire rate
+        # its free radius was sized with), so a payload or softer tires do not retune them.
+        kt_design = vehicle.design_tire_loads_N(m_pre)[0] / tire_deflection[0]
+        k_eff = k_wheel[0] * kt_design / (k_wheel[0] + kt_design)
         corner_mass = spring_load[0] / g
         self.critical_damping_wheel = 2.0 * math.sqrt(k_eff * corner_mass)
         self.passive_damper = DegressivePassiveDamper.for_vehicle(self.critical_damping_wheel, mr0)
@@ -227,7 +304,7 @@ class VehiclePlant:
         P[dyn.P_WBUMP_F], P[dyn.P_WREB_F] = front.travel_at_bump_stop, front.travel_at_rebound_stop
         P[dyn.P_WBUMP_R], P[dyn.P_WREB_R] = rear.travel_at_bump_stop, rear.travel_at_rebound_stop
         P[dyn.P_KARB_F], P[dyn.P_KARB_R] = s.anti_roll_bar_rate_front_N_per_m, s.anti_roll_bar_rate_rear_N_per_m
-        P[dyn.P_TDEF_F], P[dyn.P_TDEF_R] = (f / kt for f in tire_static)
+        P[dyn.P_TDEF_F], P[dyn.P_TDEF_R] = tire_deflection
         P[dyn.P_SPEED] = self.speed_kmh / 3.6
         P[dyn.P_REAR_DELAY_X] = wheelbase
         P[dyn.P_DAMPER_MODE] = mode
@@ -243,6 +320,10 @@ class VehiclePlant:
         P[dyn.P_TC0:dyn.P_TC0 + 6] = self.tc_design.ravel()
         P[dyn.P_IMU:dyn.P_IMU + 3] = v.imu_position_m
         P[dyn.P_SEAT:dyn.P_SEAT + 3] = v.seat_position_m
+        P[dyn.P_DAMPER_SCALE] = d.force_scale
+        P[dyn.P_ACCEL] = self.drive.acceleration_m_per_s2
+        P[dyn.P_X_START] = self.drive.start_x_m
+        P[dyn.P_STANDSTILL] = self.drive.standstill_s
         self._kin, grids = pack_for_kernel(self.tables)
         for axle, (lo, hi, inv_step, n_int) in enumerate(grids):
             P[dyn.P_KIN_LO + axle], P[dyn.P_KIN_HI + axle] = lo, hi
@@ -270,16 +351,14 @@ class VehiclePlant:
         self._dead_time_s = float(pdamp.dead_time_s)
         self._pending: list[tuple[float, tuple[float, float, float, float]]] = []
         self._last_command_s: float | None = None
-        self.recorder = PlantRecorder(max(1, int(round(pc.step_hz / record_hz))) if record_hz > 0 else 0, pc.step_hz,
+        geo = vehicle.geometry
+        self.recorder = PlantRecorder(max(1, int(round(sens.step_hz / record_hz))) if record_hz > 0 else 0, sens.step_hz,
                                       self.static_tire_load,
-                                      [config.geometry.front.free_stroke_bump_m] * 2
-                                      + [config.geometry.rear.free_stroke_bump_m] * 2,
-                                      [config.geometry.front.free_stroke_rebound_m] * 2
-                                      + [config.geometry.rear.free_stroke_rebound_m] * 2)
-        # Bus side: one encoder (alive counters) per sender, E2E check of received commands.
-        self._encoder = FrameEncoder()
-        self._decoder = FrameDecoder()
-        self._e2e = E2EReceiver()
+                                      [geo.front.free_stroke_bump_m] * 2 + [geo.rear.free_stroke_bump_m] * 2,
+                                      [geo.front.free_stroke_rebound_m] * 2 + [geo.rear.free_stroke_rebound_m] * 2)
+        # Bus side: the vehicle's encoder (alive counters), the drivers' E2E check of commands.
+        self._encoder = codec.VehicleEncoder()
+        self._e2e = codec.CommandCheck()
         self._sensor_constants = None
         self.stats = {"damper_cmd_accepted": 0, "damper_cmd_discarded": 0, "frames_sent": 0,
                       "driver_timeouts": []}
@@ -289,6 +368,35 @@ class VehiclePlant:
         self._xdot = np.zeros(dyn.N_STATE)
         self._final = np.zeros(dyn.N_FINAL)
         self._work = dyn.new_work()
+        self._final_at_step = -1
+        self.settle_to_equilibrium()
+
+    def settle_to_equilibrium(self) -> None:
+        """Puts the vehicle at rest in its static equilibrium on flat ground (wheels, body, dampers
+        de-energised): the design position when the springs and tires are set for this vehicle,
+        its sagged position otherwise. Solved on the plant's own equations (scipy root)."""
+        x = self.state
+        x[dyn.N_Q:2 * dyn.N_Q] = 0.0
+        x[18:dyn.N_STATE] = 0.0     # current rates and valve forces: nothing flows at rest
+        xdot = np.zeros(dyn.N_STATE)
+        diag = np.zeros(dyn.N_DIAG)
+        P, kin, damper_params, _ = self._kernel_args()
+        at_rest = P.copy()
+        at_rest[dyn.P_ACCEL] = 0.0     # standing, not yet driving off
+        flat = np.zeros_like(self._road)
+
+        def acceleration(q):
+            trial = x.copy()
+            trial[:dyn.N_Q] = q
+            dyn.derivative(0.0, trial, xdot, at_rest, kin, damper_params, flat, self._current_command, diag)
+            return xdot[dyn.N_Q:2 * dyn.N_Q].copy()
+
+        if np.max(np.abs(acceleration(x[:dyn.N_Q]))) <= EQUILIBRIUM_TOLERANCE:
+            return
+        sol = scipy.optimize.root(acceleration, x[:dyn.N_Q].copy(), method="hybr", tol=1e-13)
+        if np.max(np.abs(acceleration(sol.x))) > 1e-6:
+            raise ValueError(f"vehicle {self.vehicle.name!r} has no static equilibrium on flat ground: {sol.message}")
+        x[:dyn.N_Q] = sol.x
         self._final_at_step = -1
 
     # ----------------------------------------------------------------------------------------
@@ -412,7 +520,7 @@ class VehiclePlant:
         """Per sensor value (``_true_sensor_vector`` order, strut in mm): scale from SI, bias,
         noise sigma, DBC range (a sensor clips at the end of its range rather than wrapping)."""
         if self._sensor_constants is None:
-            pc = self.config.plant
+            pc = self.vehicle.sensors
             scale = np.array([1e3] * 4 + [1.0] * 6)
             bias = np.array([0.0] * 4 + list(pc.accel_bias_m_per_s2) + list(pc.gyro_bias_rad_per_s))
             # Noise is drawn per sensor group in frame order, only for groups with noise (the
@@ -421,7 +529,7 @@ class VehiclePlant:
             noisy = np.array([k for k, s in enumerate(sigma) if s], dtype=np.intp)
             ranges = {}
             for name, _ in SENSOR_FRAMES:
-                ranges.update({s.name: (s.minimum, s.maximum) for s in self._encoder.db.get_message_by_name(name).signals})
+                ranges.update({s.name: (s.minimum, s.maximum) for s in codec.database().get_message_by_name(name).signals})
             names = [n for _, frame_names in SENSOR_FRAMES for n in frame_names]
             lo = np.array([ranges[n][0] for n in names], float)
             hi = np.array([ranges[n][1] for n in names], float)
@@ -432,7 +540,7 @@ class VehiclePlant:
         """The vehicle's sensor frames of the cycle starting at t_cycle_start: the plant is first
         advanced to the sampling instant t_cycle_start + plant.sensor_phase_s; STRUT_POS, IMU_ACCEL,
         IMU_RATE then follow back to back (FRAME_SPACING_S), SUSP_MODE_REQ every 10th cycle."""
-        t_sample = t_cycle_start + self.config.plant.sensor_phase_s
+        t_sample = t_cycle_start + self.vehicle.sensors.sensor_phase_s
         self.advance(t_sample)
         scale, bias, noisy, sigma, lo, hi = self._sensor_model()
         measured = self._true_sensor_vector() * scale + bias
@@ -443,7 +551,7 @@ class VehiclePlant:
                   for (name, names), start in zip(SENSOR_FRAMES, SENSOR_FRAME_STARTS)]
         cycle = int(round(t_cycle_start / SENSOR_PERIOD_S))
         if cycle % MODE_REQ_EVERY == 0:
-            frames.append(("SUSP_MODE_REQ", {"ModeReq": int(self.mode_request)}))
+            frames.append(("SUSP_MODE_REQ", {"ModeReq": self.mode_request}))
         out = []
         for k, (name, signals) in enumerate(frames):
             frame_id, data = self._encoder.encode(name, signals)
@@ -459,16 +567,15 @@ class VehiclePlant:
         command was accepted."""
         if msg.arbitration_id != DAMPER_CMD or msg.is_error_frame or msg.is_remote_frame:
             return False
-        status = self._e2e.check(msg.arbitration_id, bytes(msg.data))
-        if not status.accepted:
+        if not self._e2e.check(msg.arbitration_id, bytes(msg.data)):
             self.stats["damper_cmd_discarded"] += 1
             return False
-        values = self._decoder.decode(msg.arbitration_id, bytes(msg.data))
+        values = codec.decode(msg.arbitration_id, bytes(msg.data))
         currents = [values[f"Current_{c.upper()}"] for c in CORNERS]
         self.stats["damper_cmd_accepted"] += 1
         self.apply_currents(currents, float(msg.timestamp) if t_s is None else float(t_s))
         return True
 
     @property
-    def e2e_counters(self):
-        return self._e2e.counters.get(DAMPER_CMD)
+    def e2e_counters(self) -> codec.CommandCheck:
+        return self._e2e

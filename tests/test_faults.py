@@ -47,7 +47,8 @@ def _run(tmp_path, faults, *, seed=1, duration=None):
     total = duration or round(end + TAIL, 6)
     logging.disable(logging.WARNING)
     try:
-        metrics = run_closed_loop(CONFIG, "sky-ra", TRACK, duration_s=total, seed=seed,
+        # a vehicle already driving on the track from t = 0: the faults hit it while it moves
+        metrics = run_closed_loop(CONFIG, "sky-ra", TRACK, duration_s=total, seed=seed, start_at_rest=False,
                                   out_dir=tmp_path, tap=injector, write_report=False)
     finally:
         logging.disable(logging.NOTSET)

@@ -46,7 +46,9 @@ def test_run_writes_every_file_with_every_key(sky_ra_run):
     assert on_disk["rattlespace_max_pct"] == max(on_disk["rattlespace_pct"].values())
     for key in TIMING_KEYS:
         assert key in on_disk["timing"], key
-    assert on_disk["timing"]["cycles"] == round(DURATION_S / 0.01)
+    # the run-up from rest, then DURATION_S on the track
+    assert on_disk["timing"]["cycles"] == round(on_disk["simulated_s"] / 0.01)
+    assert on_disk["simulated_s"] == pytest.approx(on_disk["window"]["track_reached_s"] + DURATION_S, abs=0.011)
     assert "lockstep" in on_disk["timing"]["basis"]
     assert sum(on_disk["states"].values()) == pytest.approx(1.0, abs=1e-6)
 
@@ -95,7 +97,7 @@ def test_passive_run_has_no_controller_on_the_bus(config, tmp_path):
                               write_report=False)
     assert metrics["timing"]["cycles"] == 0
     assert "0x200" not in metrics["frames"]["per_id"]
-    assert metrics["frames"]["per_id"]["0x110"] == 200
+    assert metrics["frames"]["per_id"]["0x110"] == round(metrics["simulated_s"] / 0.01)
 
 
 def test_tap_sees_both_directions_and_can_drop_commands(config, tmp_path):
@@ -128,3 +130,20 @@ def test_tap_delay_holds_frames_back(config, tmp_path):
                               tap=delay_sensors, write_report=False)
     # sensor frames stamped +2 ms... +2.5 ms, delayed 5 ms: 2.5...3 ms before the next cycle
     assert metrics["timing"]["sensor_to_command_latency_ms_p99"] == pytest.approx(2.5, abs=0.01)
+
+
+def test_the_controller_starts_with_the_vehicle_at_rest_and_the_window_says_what_it_scores(sky_ra_run):
+    _, metrics = sky_ra_run
+    w = metrics["window"]
+    # the controller's start is in the run (from t = 0, at rest), not cut off the record
+    assert metrics["timing"]["cycles"] == round(metrics["simulated_s"] / 0.01)
+    assert 0.0 < w["track_reached_s"] < w["on_track_s"] and w["end_s"] == pytest.approx(metrics["simulated_s"])
+    assert w["reason"] and metrics["evaluated_s"] == pytest.approx(w["end_s"] - w["start_s"], abs=0.003)
+
+
+def test_a_long_enough_run_scores_from_on_the_track_plus_settling(config, tmp_path):
+    metrics = run_closed_loop(config, "passive", "nf-heave", None, 12.0, seed=1, out_dir=tmp_path,
+                              write_report=False)
+    w = metrics["window"]
+    assert w["start_s"] == pytest.approx(w["on_track_s"] + metrics["settle_s"], abs=0.003)
+    assert "after the vehicle reaches the track and settles" in w["reason"]

@@ -65,7 +65,7 @@ def test_the_controller_was_killed_and_a_new_one_started(run):
     assert (out / "controller.log").exists() and (out / "controller.restart1.log").exists()
     # The plant ran on without the controller and did not hang on it.
     plant = processes["plant"]
-    assert plant["cycles"] == round(DURATION_S / P)
+    assert plant["cycles"] == round(metrics["simulated_s"] / P)
     assert plant["cycles_paced_without_controller"] > 0
 
 

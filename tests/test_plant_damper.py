@@ -155,8 +155,7 @@ def test_valve_force_step_waits_the_dead_time_then_reaches_90_percent_in_10_to_2
 
 
 def test_vehicle_valve_step_dead_time_rise_hold_and_de_energise():
-    config = load_config()
-    plant = VehiclePlant(config, _flat_track(), speed_kmh=0.0, damper="semi-active", record_hz=1000.0)
+    plant = VehiclePlant("nominal", _flat_track(), speed_kmh=0.0, damper="semi-active", record_hz=1000.0)
     t_cmd = 0.1
     plant.apply_currents([2.0] * 4, t_cmd)
     plant.advance(0.4)
@@ -176,22 +175,20 @@ def test_vehicle_valve_step_dead_time_rise_hold_and_de_energise():
 
 
 def test_fixed_current_is_held_whatever_the_bus_says():
-    config = load_config()
-    plant = VehiclePlant(config, _flat_track(), speed_kmh=0.0, damper="semi-active", record_hz=1000.0,
+    plant = VehiclePlant("nominal", _flat_track(), speed_kmh=0.0, damper="semi-active", record_hz=1000.0,
                          fixed_current_A=1.25)
     plant.apply_currents([0.0] * 4, 0.05)
     plant.advance(0.3)
     np.testing.assert_array_equal(plant.recorder.current_delivered, 1.25)
     assert plant.stats["driver_timeouts"] == []
     with pytest.raises(ValueError, match="outside the drivers' range"):
-        VehiclePlant(config, _flat_track(), speed_kmh=0.0, fixed_current_A=5.0)
+        VehiclePlant("nominal", _flat_track(), speed_kmh=0.0, fixed_current_A=5.0)
 
 
 def test_the_vehicle_dampers_take_energy_out_of_a_rough_ride():
     from plant_sim.tracks import make_track  # noqa: PLC0415
-    config = load_config()
-    plant = VehiclePlant(config, make_track("iso-rough", 1, 10.0), 10.0, 1, damper="semi-active",
-                         record_hz=1000.0, fixed_current_A=1.0)
+    plant = VehiclePlant("nominal", make_track("iso-rough", 1, 10.0), 10.0, 1, damper="semi-active",
+                         record_hz=1000.0, fixed_current_A=1.0, start_at_rest=False)
     plant.advance(3.0)
     rec = plant.recorder
     for c in ("fl", "fr", "rl", "rr"):

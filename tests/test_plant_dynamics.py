@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.config import load_config
+from plant_sim.params import load_vehicle
 from plant_sim import dynamics as dyn
 from plant_sim.modes import natural_frequencies
 from plant_sim.tracks import Track, make_step_track, make_track
@@ -18,12 +18,12 @@ WHEEL_HOP_HZ = 8.95
 
 @pytest.fixture(scope="module")
 def config():
-    return load_config()
+    return load_vehicle()
 
 
 @pytest.fixture(scope="module")
 def undamped_config():
-    return load_config(overrides={"suspension": {"tire_damping_Ns_per_m": 0.0}})
+    return load_vehicle(overrides={"suspension": {"tire_damping_Ns_per_m": 0.0}})
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def sine_track(amplitude_m: float, wavelength_m: float, antisymmetric: bool) -> 
 
 
 def test_static_equilibrium_is_at_the_design_deflection(config):
-    plant = VehiclePlant(config, flat_track(), damper="passive")
+    plant = VehiclePlant(config, flat_track(), damper="passive", start_at_rest=False)
     plant.advance(2.0)
     rec = plant.recorder
     assert np.max(np.abs(rec.strut_defl)) < 0.5e-3
@@ -72,7 +72,7 @@ def _decay_frequency(t: np.ndarray, y: np.ndarray) -> float:
 
 @pytest.mark.parametrize("dof,key", [(0, "heave_hz"), (1, "roll_hz"), (2, "pitch_hz")])
 def test_free_decay_frequencies_equal_the_modes(undamped_config, modes, dof, key):
-    plant = VehiclePlant(undamped_config, flat_track(), damper="none", record_hz=1000.0)
+    plant = VehiclePlant(undamped_config, flat_track(), damper="none", record_hz=1000.0, start_at_rest=False)
     # Perturb the body alone, with the wheels moved along so the wheel modes stay quiet.
     plant.state[dof] = 1e-3
     if dof == 0:
@@ -85,7 +85,7 @@ def test_free_decay_frequencies_equal_the_modes(undamped_config, modes, dof, key
 
 
 def test_energy_never_increases_with_passive_dampers(config):
-    plant = VehiclePlant(config, flat_track(), damper="passive", record_hz=1000.0, record_energy=True)
+    plant = VehiclePlant(config, flat_track(), damper="passive", record_hz=1000.0, record_energy=True, start_at_rest=False)
     plant.state[0], plant.state[1], plant.state[2] = 0.02, 0.01, -0.005
     plant.state[3:7] = [0.01, -0.005, 0.0, 0.008]
     plant.state[7:10] = [0.1, -0.05, 0.05]
@@ -99,7 +99,7 @@ def test_energy_never_increases_with_passive_dampers(config):
 
 
 def test_symmetric_road_excites_no_roll(config):
-    plant = VehiclePlant(config, sine_track(0.005, 3.0, False), speed_kmh=10.0, damper="passive")
+    plant = VehiclePlant(config, sine_track(0.005, 3.0, False), speed_kmh=10.0, damper="passive", start_at_rest=False)
     plant.advance(10.0)
     rec = plant.recorder
     assert np.max(np.abs(rec.heave_acc)) > 0.05
@@ -110,7 +110,7 @@ def test_antisymmetric_road_excites_no_heave_in_the_small_amplitude_limit(config
     ratios = []
     for amplitude in (0.004, 0.0004):
         # Linear dampers: the real damper's bump/rebound asymmetry turns roll into heave at first order.
-        plant = VehiclePlant(config, sine_track(amplitude, 3.0, True), speed_kmh=14.4, damper="passive-ride")
+        plant = VehiclePlant(config, sine_track(amplitude, 3.0, True), speed_kmh=14.4, damper="passive-ride", start_at_rest=False)
         plant.advance(10.0)
         rec = plant.recorder
         ratios.append(np.sqrt(np.mean(rec.heave_acc ** 2)) / np.sqrt(np.mean(rec.roll_acc ** 2)))
@@ -125,7 +125,7 @@ def test_road_step_beyond_the_stroke_hits_the_bump_stop(config):
     # would round it over its contact patch and the body would partly follow).
     from dataclasses import replace
     point_contact = replace(config, suspension=replace(config.suspension, tire_contact_length_m=0.0))
-    plant = VehiclePlant(point_contact, make_step_track(0.30, ramp_m=0.3), speed_kmh=5.0, damper="passive")
+    plant = VehiclePlant(point_contact, make_step_track(0.30, ramp_m=0.3), speed_kmh=5.0, damper="passive", start_at_rest=False)
     plant.advance(6.0)
     rec = plant.recorder
     bump_travel = plant.params[dyn.P_WBUMP_F]
@@ -136,7 +136,7 @@ def test_road_step_beyond_the_stroke_hits_the_bump_stop(config):
 
 
 def test_road_falling_away_faster_than_free_fall_lifts_the_wheels(config):
-    plant = VehiclePlant(config, make_step_track(-0.25, ramp_m=0.05), speed_kmh=10.0, damper="passive")
+    plant = VehiclePlant(config, make_step_track(-0.25, ramp_m=0.05), speed_kmh=10.0, damper="passive", start_at_rest=False)
     plant.advance(9.0)
     rec = plant.recorder
     assert rec.lift_off[:, 0].any() and rec.lift_off[:, 2].any()
@@ -158,7 +158,7 @@ def test_same_seed_gives_bit_identical_trajectories(config):
 
 
 def test_actuator_is_minus_3_db_at_its_bandwidth(config):
-    bandwidth = config.damper.actuator_bandwidth_hz
+    bandwidth = 30.0
     wn = actuator_natural_frequency_rad_s(bandwidth)
     w = 2 * math.pi * bandwidth
     gain = abs(wn ** 2 / (1j * w + wn) ** 2)
@@ -166,13 +166,13 @@ def test_actuator_is_minus_3_db_at_its_bandwidth(config):
 
 
 def test_actuator_step_has_no_overshoot_and_driver_deenergises_after_the_hold(config):
-    plant = VehiclePlant(config, flat_track(), damper="semi-active", record_hz=1000.0)
+    plant = VehiclePlant(config, flat_track(), damper="semi-active", record_hz=1000.0, start_at_rest=False)
     plant.apply_currents([2.0, 2.0, 2.0, 2.0], 0.1)
     plant.advance(0.5)
     rec = plant.recorder
     delivered = rec.current_delivered[:, 0]
-    hold = config.damper.command_hold_s
+    hold = plant.plant_damper.command_hold_s
     during = (rec.t > 0.1) & (rec.t <= 0.1 + hold)
     assert np.max(delivered) <= 2.0 + 1e-9
     assert delivered[during][-1] > 1.0
-    assert delivered[-1] == pytest.approx(config.damper.deenergised_current_A, abs=1e-3)
+    assert delivered[-1] == pytest.approx(plant.plant_damper.deenergised_current_A, abs=1e-3)

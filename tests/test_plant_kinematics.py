@@ -8,13 +8,14 @@ from firmware_py.config import load_config
 from firmware_py.kinematics.linkage import motion_ratio, roll_centre, solve_corner, wheel_travel
 from firmware_py.kinematics.rollaxis import roll_axis_frame
 from plant_sim import dynamics as dyn
+from plant_sim.params import load_vehicle
 from plant_sim.kintables import Q_ICY, Q_ICZ, Q_S, Q_TCX, Q_TCY, TABLE_STEP_M, build_tables, evaluate
 
 
 @pytest.fixture(scope="module")
 def setup():
     config = load_config()
-    return config, build_tables(config.geometry)
+    return config, build_tables(load_vehicle().geometry)
 
 
 def test_table_samples_the_solver_at_half_a_millimetre_or_finer(setup):
@@ -54,7 +55,7 @@ def test_kernel_roll_axis_frame_equals_the_rollaxis_module(setup):
     travels = np.array([wheel_travel(a, d) for a, d in zip(axles, deflections)])
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
     from plant_sim.tracks import make_track  # noqa: PLC0415
-    plant = VehiclePlant(config, make_track("bump-sym"), record_hz=0.0)
+    plant = VehiclePlant("nominal", make_track("bump-sym"), record_hz=0.0)
     args = plant._kernel_args()
     M = np.zeros((3, 3))
     ra = np.zeros(5)
@@ -76,7 +77,7 @@ def test_analytic_mass_matrix_derivative_equals_its_central_difference(setup):
     config, _ = setup
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
     from plant_sim.tracks import make_track  # noqa: PLC0415
-    plant = VehiclePlant(config, make_track("bump-sym"), record_hz=0.0)
+    plant = VehiclePlant("nominal", make_track("bump-sym"), record_hz=0.0)
     P, kin = plant._kernel_args()[:2]
     rng = np.random.default_rng(3)
     h = 1e-5

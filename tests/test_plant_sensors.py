@@ -7,7 +7,7 @@ import pytest
 
 from firmware_py.codec import (IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ, E2EReceiver,
                                FrameDecoder, FrameEncoder)
-from firmware_py.config import load_config
+from plant_sim.params import load_vehicle
 from firmware_py.types import ControlMode
 from plant_sim.tracks import make_track
 from plant_sim.vehicle import VehiclePlant
@@ -16,11 +16,12 @@ STRUT_LSB_MM, ACCEL_LSB, GYRO_LSB = 0.1, 0.001, 0.0001
 
 
 def _plant(overrides=None, **kw):
-    config = load_config(overrides=overrides)
-    return VehiclePlant(config, make_track("iso-rough", seed=2), seed=3, damper="passive", **kw)
+    vehicle = load_vehicle(overrides=overrides)
+    kw.setdefault("start_at_rest", False)
+    return VehiclePlant(vehicle, make_track("iso-rough", seed=2), seed=3, damper="passive", **kw)
 
 
-QUIET = {"plant": {"strut_noise_mm": 0.0, "accel_noise_m_per_s2": 0.0, "gyro_noise_rad_per_s": 0.0,
+QUIET = {"sensors": {"strut_noise_mm": 0.0, "accel_noise_m_per_s2": 0.0, "gyro_noise_rad_per_s": 0.0,
                    "accel_bias_m_per_s2": [0.0, 0.0, 0.0], "gyro_bias_rad_per_s": [0.0, 0.0, 0.0]}}
 
 
@@ -42,7 +43,7 @@ def test_frames_decode_to_the_true_state_within_quantisation():
         ids = [m.arbitration_id for m in frames]
         assert ids[:3] == [STRUT_POS, IMU_ACCEL, IMU_RATE]
         assert (SUSP_MODE_REQ in ids) == (k % 10 == 0)
-        phase = plant.config.plant.sensor_phase_s
+        phase = plant.vehicle.sensors.sensor_phase_s
         assert all(k * 0.01 + phase <= m.timestamp < (k + 1) * 0.01 for m in frames)
         for m in frames:
             assert e2e.check(m.arbitration_id, bytes(m.data)).accepted
@@ -61,7 +62,7 @@ def test_frames_decode_to_the_true_state_within_quantisation():
 
 def test_noise_and_bias_stay_within_their_configured_size():
     plant = _plant()
-    pc = plant.config.plant
+    pc = plant.vehicle.sensors
     decoder = FrameDecoder()
     errors = []
     for k in range(400):
@@ -88,8 +89,8 @@ def _command(encoder, currents):
 
 
 def test_corrupted_damper_cmd_is_discarded_and_a_valid_one_applied():
-    config = load_config()
-    plant = VehiclePlant(config, make_track("iso-rough", seed=2), damper="semi-active", record_hz=1000.0)
+    plant = VehiclePlant("nominal", make_track("iso-rough", seed=2), damper="semi-active", record_hz=1000.0,
+                         start_at_rest=False)
     encoder = FrameEncoder()
     good = _command(encoder, [2.0, 2.0, 2.0, 2.0])
     assert plant.on_frame(good, t_s=0.0)

@@ -97,18 +97,18 @@ def test_enveloped_track_filters_the_road_not_an_already_filtered_profile():
 
 
 def test_make_track_applies_the_configured_contact_length():
-    from firmware_py.config import load_config  # noqa: PLC0415
-    length = load_config().suspension.tire_contact_length_m
+    from plant_sim.params import load_vehicle  # noqa: PLC0415
+    length = load_vehicle().suspension.tire_contact_length_m
     assert make_track("washboard-sym", 1).contact_length_m == length
     assert make_track("washboard-sym", 1, contact_length_m=0.0).contact_length_m == 0.0
     assert isinstance(make_track("bump-sym"), Track)
 
 
 def test_plant_envelopes_the_road_with_the_configured_contact_length():
-    from firmware_py.config import load_config
+    from plant_sim.params import load_vehicle
     from plant_sim.tracks import make_track
     from plant_sim.vehicle import VehiclePlant
-    config = load_config(overrides={"suspension": {"tire_contact_length_m": 0.2}})
+    config = load_vehicle(overrides={"suspension": {"tire_contact_length_m": 0.2}})
     track = make_track("iso-rough", seed=3)
     plant = VehiclePlant(config, track, seed=3)
     assert plant.track.contact_length_m == 0.2

@@ -17,6 +17,7 @@ from firmware_py.runtime import ControllerCore
 from firmware_py.scheduler import FrameTrigger
 from firmware_py.types import ControllerState, ControlMode
 from hil.harness import resolve_run
+from plant_sim.params import load_vehicle
 from plant_sim.vehicle import VehiclePlant
 
 P = 0.01
@@ -28,8 +29,9 @@ def _drive(track: str, duration_s: float, *, freeze=(), freeze_at_s=0.0, plant=N
     """(core, longest same-code run per signal, heave velocity estimate per cycle)."""
     config = load_config(overrides={"plant": dict(QUIET_IMU, **(plant or {}))})
     track_obj, speed, _ = resolve_run(track, None, duration_s, 1)
-    vehicle = VehiclePlant(config, track_obj, speed, 1, damper="semi-active", record_hz=0.0,
-                           mode_request=ControlMode.SKYHOOK_RA)
+    vehicle = VehiclePlant(load_vehicle(overrides={"sensors": dict(QUIET_IMU, **(plant or {}))}), track_obj, speed, 1,
+                           damper="semi-active", record_hz=0.0, mode_request=int(ControlMode.SKYHOOK_RA),
+                           start_at_rest=False)
     core = ControllerCore(config, ControlMode.SKYHOOK_RA)
     assert core.control_law is not None, core.law_unavailable_reason
     trigger = FrameTrigger(core, P)
