@@ -468,10 +468,6 @@ class ControllerCore:
             return None, True      # a law without observe(): stepped only to stay warm
         return output, True
 
-    def _safe_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
-        """Why the controller must be SAFE now (empty: it need not)."""
-        return self._input_causes(t_s, strut_valid) + self._law_causes(t_s)
-
     def _input_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
         causes = []
         # DebouncedValidity.valid inline: "ok_now and (t - last fault) >= debounce - tolerance"
@@ -505,11 +501,6 @@ class ControllerCore:
         if self._law_health.valid(t_s):
             return []
         return [f"control law error: {self._law_error_text}"]
-
-    def _degraded_causes(self, t_s: float, strut_valid: list[bool]) -> list[str]:
-        """Why the controller runs DEGRADED (given no SAFE cause)."""
-        return (self._corner_causes(strut_valid) + self._correction_causes(t_s)
-                + self._kinematics_causes(t_s))
 
     def _corner_causes(self, strut_valid: list[bool]) -> list[str]:
         if strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]:

@@ -388,6 +388,28 @@ def test_bus_off_and_error_passive_go_safe_at_once(can_id, controller, reason):
     assert core.stats.bus_errors[f"error frame ({reason})"] == 1
 
 
+def test_python_can_error_frame_messages_are_classified():
+    """As python-can's socketcan backend delivers them: is_error_frame, the error class in
+    arbitration_id (the CAN ID masked to 11 bits), the details in data."""
+    import can
+    cfg, core, trig, stream = setup()
+    run_cycles(trig, stream, 0, 20)
+    trig.feed_message(can.Message(timestamp=0.2055, arbitration_id=CAN_ERR_PROT | 0x80,
+                                  is_error_frame=True, is_extended_id=False, data=bytes(8)))
+    run_cycles(trig, stream, 20, 22)
+    assert core.state == S.ACTIVE and core.stats.bus_errors["error frame"] == 1
+    trig.feed_message(can.Message(timestamp=0.2255, arbitration_id=CAN_ERR_BUSOFF,
+                                  is_error_frame=True, is_extended_id=False, data=bytes(8)))
+    run_cycles(trig, stream, 22, 24)
+    assert core.state == S.SAFE and "bus-off" in core.transitions[-1].cause
+    # a restarted controller clears nothing early: the debounce still runs from the bus-off
+    trig.feed_message(can.Message(timestamp=0.2355, arbitration_id=CAN_ERR_RESTARTED,
+                                  is_error_frame=True, is_extended_id=False, data=bytes(8)))
+    run_cycles(trig, stream, 24, 40)
+    assert core.state == S.SAFE
+    assert core.stats.bus_errors["error frame (recovered)"] == 1
+
+
 def test_error_passive_lasts_while_errors_continue_and_ends_on_recovery():
     cfg, core, trig, stream = setup()
     debounce = cfg.supervision.recovery_debounce_s
