@@ -35,3 +35,20 @@ def test_run_verb_writes_metrics(tmp_path, capsys):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["controller"] == "passive-ride" and metrics["duration_s"] == 2.0
     assert (tmp_path / "report.png").exists()
+
+
+def test_an_unknown_vehicle_is_one_line_and_exit_2(tmp_path, capsys):
+    assert cli.main(["run", "--controller", "passive", "--track", "bump-sym", "--vehicle", "no-such",
+                     "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "nominal" in err and "\n" not in err
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_run_on_the_mismatched_vehicle_says_so(tmp_path, capsys):
+    assert cli.main(["run", "--controller", "passive", "--track", "bump-sym", "--duration", "2",
+                     "--vehicle", "mismatch", "--out", str(tmp_path)]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["vehicle"] == "mismatch"
+    # the heavier vehicle on the softer tires loads them more
+    assert metrics["tire_static_kN"]["fl"] > 27.0 * 1.1

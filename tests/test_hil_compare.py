@@ -85,3 +85,29 @@ def test_demo_table_lists_every_controller_per_case():
     for name in compare.CONTROLLERS:
         assert name in text
     assert text.count("iso-rough@10") == 1
+
+
+def test_robustness_table_puts_each_controller_on_both_vehicles():
+    nominal = _results()
+    mismatched = copy.deepcopy(nominal)
+    for runs in mismatched.values():
+        for run in runs.values():
+            run["heave_rms"] *= 1.25
+    mismatched["iso-rough@10"]["sky-ra"]["heave_rms"] = 0.9 * 1.5
+    md, data = compare.robustness_table(nominal, mismatched)
+    cell = data["iso-rough@10"]["sky-ra"]
+    assert cell == {"nominal": 0.9, "mismatch": pytest.approx(1.35), "ratio": pytest.approx(1.5)}
+    assert data["iso-rough@10"]["passive"]["ratio"] == pytest.approx(1.25)
+    assert data["iso-rough@10"]["sky-ra/passive nominal"] == pytest.approx(0.45)
+    assert data["iso-rough@10"]["sky-ra/passive mismatch"] == pytest.approx(1.35 / 2.5)
+    assert "Robustness" in md and "| iso-rough@10 |" in md
+    # a run missing on the mismatched vehicle is shown as missing, not as a number
+    del mismatched["washboard-asym@10"]["sky-cg"]
+    _, data = compare.robustness_table(nominal, mismatched)
+    assert data["washboard-asym@10"]["sky-cg"]["mismatch"] is None
+
+
+def test_the_mismatched_runs_have_their_own_directory(tmp_path):
+    assert compare.run_dir(tmp_path, "iso-rough@10", "sky-ra") == tmp_path / "runs" / "iso-rough_at_10" / "sky-ra"
+    assert compare.run_dir(tmp_path, "iso-rough@10", "sky-ra", "mismatch") == (
+        tmp_path / "runs-mismatch" / "iso-rough_at_10" / "sky-ra")

@@ -142,3 +142,14 @@ def test_a_run_from_rest_is_bit_identical_for_a_seed():
         runs.append((plant.recorder.data.copy(), [bytes(m.data) for m in plant.sensor_frames(3.0)]))
     assert np.array_equal(runs[0][0], runs[1][0], equal_nan=True) and runs[0][1] == runs[1][1]
     assert math.isfinite(float(runs[0][0][-1, 1]))
+
+
+def test_plant_cli_takes_the_vehicle_and_refuses_a_bad_one(capsys):
+    from plant_sim.__main__ import main  # noqa: PLC0415
+    assert main(["modes", "--json", "--vehicle", "mismatch"]) == 0
+    heavy = __import__("json").loads(capsys.readouterr().out)
+    assert main(["modes", "--json"]) == 0
+    light = __import__("json").loads(capsys.readouterr().out)
+    assert heavy["heave_hz"] < light["heave_hz"]          # more mass on the same springs
+    assert main(["modes", "--vehicle", "nope.toml"]) == 2
+    assert capsys.readouterr().err.startswith("error:")
