@@ -188,6 +188,11 @@ class ControllerCore:
         """The newest transitions (bounded: ``state_machine.TRANSITION_HISTORY``)."""
         return self.state_machine.transitions
 
+    @property
+    def transition_count(self) -> int:
+        """Every transition since start, including those the bounded history dropped."""
+        return self.state_machine.transition_count
+
     # ----------------------------------------------------------------------------------------
     # inputs
     # ----------------------------------------------------------------------------------------

@@ -91,3 +91,17 @@ def test_fault_of_is_the_flag_and_reuses_it():
     bits = int(Fault.RANGE | Fault.CONTROL_LAW_ERROR)
     assert fault_of(bits) == Fault.RANGE | Fault.CONTROL_LAW_ERROR
     assert fault_of(bits) is fault_of(bits)
+
+
+def test_core_exposes_the_bounded_history_and_the_full_count():
+    from firmware_py.config import load_config
+    from firmware_py.runtime import ControllerCore
+    core = ControllerCore(load_config(), control_law=None)
+    core.state_machine.history = 2
+    for k in range(5):
+        if k % 2 == 0:
+            core.safe_frames(k * 0.1)                    # INIT/ACTIVE -> SAFE
+        else:
+            core.state_machine.enter(k * 0.1, S.ACTIVE, "recovered")
+    assert core.transition_count == 5 and len(core.transitions) == 2
+    assert core.transitions is core.state_machine.transitions and core.state is S.SAFE
