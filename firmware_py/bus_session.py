@@ -28,7 +28,7 @@ import can
 
 from firmware_py import canlog
 from firmware_py.bus import BusOpenError, set_receive_buffer
-from firmware_py.scheduler import set_thread_scheduling
+from firmware_py.scheduler import leave_stop_signals_to_main_thread, set_thread_scheduling
 
 log = logging.getLogger("firmware_py.bus_session")
 
@@ -128,6 +128,7 @@ class ReceiveThread(threading.Thread):
         self._stop_event = threading.Event()
 
     def run(self) -> None:
+        leave_stop_signals_to_main_thread()
         self.scheduling_warning = set_thread_scheduling(self.priority)
         stop = self._stop_event
         receiver, frame_log = self.receiver, self.frame_log

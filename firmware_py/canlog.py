@@ -39,7 +39,7 @@ from typing import Any
 
 import can
 
-from firmware_py.scheduler import set_thread_scheduling
+from firmware_py.scheduler import leave_stop_signals_to_main_thread, set_thread_scheduling
 
 log = logging.getLogger("firmware_py.canlog")
 
@@ -167,6 +167,7 @@ class RotatingCanLog(can.SizedRotatingLogger):
         self._jobs.put(path)
 
     def _compress_loop(self) -> None:
+        leave_stop_signals_to_main_thread()
         set_thread_scheduling(0)   # zlib must never compete with the control loop
         while True:
             job = self._jobs.get()
@@ -291,6 +292,7 @@ class BackgroundLog(can.Listener):
             self.dropped += 1
 
     def _write_loop(self) -> None:
+        leave_stop_signals_to_main_thread()
         set_thread_scheduling(0)   # the disk may wait; the control loop must not wait for it
         get, writer = self._queue.get, self.writer
         while True:

@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import logging.handlers
 import math
 import os
 import queue
@@ -90,8 +91,9 @@ from firmware_py.bus_session import (BUS_REOPEN_INTERVAL_S, RECEIVE_BACKOFF_MAX_
 from firmware_py.codec import FrameEncoder, load_database
 from firmware_py.config import load_config
 from firmware_py.runtime import ControllerCore
-from firmware_py.scheduler import (ClockTrigger, FrameTrigger, apply_realtime, lock_memory,
-                                   receive_priority)
+from firmware_py.scheduler import (ClockTrigger, FrameTrigger, apply_realtime,
+                                   leave_stop_signals_to_main_thread, lock_memory, receive_priority,
+                                   set_thread_scheduling)
 from firmware_py.types import ControllerState, ControlMode
 
 log = logging.getLogger("firmware_py.runner")
@@ -129,13 +131,59 @@ class FieldsFormatter(logging.Formatter):
         return text
 
 
-def setup_logging(verbose: int) -> None:
+# Log records waiting for stderr (journald): a burst of warnings at a fault is a few dozen.
+LOG_RECORDS_QUEUED = 1000
+
+
+class LogPump:
+    """stderr logging off the control thread: records pass a bounded queue to a thread that
+    writes them, so the loop never waits for journald's pipe; a full queue drops the record
+    (``dropped``). ``stop()`` writes what is queued."""
+
+    def __init__(self, handler: logging.Handler, max_records: int = LOG_RECORDS_QUEUED):
+        self.handler = handler
+        self.queue: queue.Queue = queue.Queue(max_records)
+        self.dropped = 0
+        self.enqueue = _CountingQueueHandler(self)
+        self._thread = threading.Thread(target=self._run, name="log-pump", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        leave_stop_signals_to_main_thread()
+        set_thread_scheduling(0)
+        while (record := self.queue.get()) is not None:
+            self.handler.handle(record)
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        try:
+            self.queue.put(None, timeout=timeout_s)
+        except queue.Full:
+            return
+        self._thread.join(timeout_s)
+
+
+class _CountingQueueHandler(logging.handlers.QueueHandler):
+    def __init__(self, pump: LogPump):
+        super().__init__(pump.queue)
+        self.pump = pump
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        try:
+            self.queue.put_nowait(record)
+        except queue.Full:
+            self.pump.dropped += 1
+
+
+def setup_logging(verbose: int) -> LogPump:
+    """The package's log to stderr, through a LogPump (stop it at the end)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(FieldsFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    pump = LogPump(handler)
     root = logging.getLogger("firmware_py")
-    root.handlers[:] = [handler]
+    root.handlers[:] = [pump.enqueue]
     root.setLevel(logging.DEBUG if verbose > 1 else logging.INFO if verbose >= 0 else logging.WARNING)
     root.propagate = False
+    return pump
 
 
 # ------------------------------------------------------------------------------------------------
@@ -231,6 +279,7 @@ class DemoScenario(threading.Thread):
         return out
 
     def run(self) -> None:
+        leave_stop_signals_to_main_thread()
         t0 = time.monotonic()
         k = 0
         while not self.stop_event.is_set():
@@ -760,10 +809,13 @@ def main(argv: list[str] | None = None) -> int:
     overrides = (None if args.log_rotate_bytes is None
                  else {"logging": {"rotate_max_bytes": args.log_rotate_bytes}})
     config = load_config(args.config, overrides)
-    setup_logging(-1 if args.quiet else args.verbose)
+    pump = setup_logging(-1 if args.quiet else args.verbose)
     runner = Runner(args, config)
     try:
         return runner.run()
     except BusOpenError as exc:
+        pump.stop()      # the log lines before the error line
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BUS_ERROR
+    finally:
+        pump.stop()

@@ -19,6 +19,8 @@ import gc
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from typing import Callable
 
@@ -256,6 +258,19 @@ def set_thread_scheduling(priority: int) -> str | None:
     except (OSError, AttributeError) as exc:
         return f"thread scheduling (priority {priority}) not applied: {exc}"
     return None
+
+
+# The signals that stop the controller; only the main thread (where Python runs their handlers)
+# takes them.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def leave_stop_signals_to_main_thread() -> None:
+    """Called first thing by every helper thread: it blocks SIGINT/SIGTERM, so the kernel
+    delivers them to the main thread, whose wait they then interrupt at once (delivered to a
+    helper thread, Python's handler would only run when the main thread's wait times out)."""
+    if threading.current_thread() is not threading.main_thread():
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
 
 
 # <sys/mman.h> on Linux

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from firmware_py.scheduler import set_thread_scheduling
+from firmware_py.scheduler import leave_stop_signals_to_main_thread, set_thread_scheduling
 
 NOTIFY_SOCKET_ENV = "NOTIFY_SOCKET"
 WATCHDOG_USEC_ENV = "WATCHDOG_USEC"
@@ -200,6 +200,7 @@ class StatusFile:
         self._thread.start()
 
     def _run(self) -> None:
+        leave_stop_signals_to_main_thread()
         set_thread_scheduling(0)
         while not self._stop.wait(self.interval_s):
             self.write()

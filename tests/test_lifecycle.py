@@ -697,3 +697,53 @@ def test_lock_memory_locks_or_says_why(tmp_path):
     assert without.returncode == 0, without.stderr
     plain = json.loads(canlog.meta_path(tmp_path / "plain.log").read_text())["realtime"]
     assert plain["memory_locked"] is None                  # not asked for: not claimed
+
+
+def _blocked_signals(thread: threading.Thread) -> int:
+    for line in open(f"/proc/self/task/{thread.native_id}/status"):
+        if line.startswith("SigBlk:"):
+            return int(line.split()[1], 16)
+    raise AssertionError("no SigBlk line")
+
+
+def test_helper_threads_leave_the_stop_signals_to_the_main_thread():
+    class Slow(can.Listener):
+        def on_message_received(self, msg):
+            pass
+
+    background = canlog.BackgroundLog(Slow(), name="probe log")
+    background.on_message_received(can.Message(arbitration_id=1, data=b""))
+    while background.written < 1:
+        time.sleep(0.001)
+    (thread,) = [t for t in threading.enumerate() if t.name == "canlog-probe"]
+    mask = _blocked_signals(thread)
+    background.stop()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        assert mask & (1 << (signum - 1))
+    assert not _blocked_signals(threading.main_thread()) & (1 << (signal.SIGTERM - 1))
+
+
+def test_stderr_logging_never_waits_for_its_reader():
+    release = threading.Event()
+    written = []
+
+    class SlowJournal(logging.Handler):
+        def emit(self, record):
+            release.wait(10)
+            written.append(record.getMessage())
+
+    pump = runner.LogPump(SlowJournal(), max_records=3)
+    logger = logging.getLogger("firmware_py.test_pump")
+    logger.propagate = False
+    logger.addHandler(pump.enqueue)
+    try:
+        started = time.monotonic()
+        for i in range(10):
+            logger.warning("record %d", i)
+        assert time.monotonic() - started < 1.0
+        assert 10 - 3 - 1 <= pump.dropped <= 10 - 3
+        release.set()
+        pump.stop()
+    finally:
+        logger.removeHandler(pump.enqueue)
+    assert written[0] == "record 0" and len(written) == 10 - pump.dropped
