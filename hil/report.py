@@ -35,7 +35,9 @@ def run_report(record, trace, metrics: dict, path: Path) -> None:
     """report.png: body accelerations, damper currents, strut travel, tire loads over time, and
     spectra of the body motion and of the seat's vertical acceleration."""
     t = record.t
-    settle = metrics["settle_s"]
+    # what is not scored: up to the metrics window's start (run-up, ramp, settling)
+    window = metrics.get("window")
+    settle = (float(window["start_s"]) - float(t[0])) if window else metrics["settle_s"]
     fig, axes = plt.subplots(3, 2, figsize=(15, 11), constrained_layout=True)
     title = (f"{metrics['controller']} on {metrics['track']} at {metrics['speed_kmh']:g} km/h, "
              f"seed {metrics['seed']}: heave {metrics['heave_rms']:.3g} m/s², "
@@ -87,7 +89,7 @@ def run_report(record, trace, metrics: dict, path: Path) -> None:
 
     for ax in (axes[0, 0], axes[1, 0], axes[1, 1]):
         ax.axvspan(t[0], t[0] + settle, color="0.9", zorder=-1)
-        ax.set_xlabel("t [s] (shaded: settling, not evaluated)")
+        ax.set_xlabel("t [s] (shaded: before the metrics window, not evaluated)")
         ax.grid(alpha=0.3)
 
     start = int(np.searchsorted(t, t[0] + settle))

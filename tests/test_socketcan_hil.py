@@ -423,8 +423,9 @@ def test_lockstep_processes_over_vcan0_lose_nothing_and_log_for_can_utils(tmp_pa
     duration = 1.0
     # The plant (a fresh interpreter) reports numba cache hits and misses on its stdout.
     monkeypatch.setenv("NUMBA_DEBUG_CACHE", "1")
+    # already driving at t = 0 (no run-up from rest: the run stays 1 s under emulation)
     metrics = run_closed_loop(load_config(), "sky-ra", "iso-smooth", None, duration, 1, bus="socketcan",
-                              channel=CHANNEL, out_dir=out, write_report=False)
+                              channel=CHANNEL, out_dir=out, write_report=False, start_at_rest=False)
     processes_log = (out / "processes.log").read_text()
     n = round(duration / 0.01)
     plant = metrics["processes"]["plant"]
@@ -633,10 +634,9 @@ def _precompile_plant_for_generic_cpu() -> None:
     """The plant's own warm-up (every kernel its run uses) on the host with the guest's numba
     target, so the guest loads the kernels from the shared cache instead of compiling them under
     emulation (the HIL test checks the cache hits)."""
-    probe = ("from firmware_py.config import load_config; from firmware_py.types import ControlMode; "
-             "from plant_sim.tracks import make_track; from plant_sim.vehicle import VehiclePlant; "
-             "from plant_sim.__main__ import _warm_up; c = load_config(); t = make_track('iso-smooth', 1, None); "
-             "_warm_up(VehiclePlant(c, t, t.speed_kmh, 1, damper='semi-active', mode_request=ControlMode.SKYHOOK_RA))")
+    probe = ("from plant_sim.tracks import make_track; from plant_sim.vehicle import VehiclePlant; "
+             "from plant_sim.__main__ import _warm_up; t = make_track('iso-smooth', 1, None); "
+             "_warm_up(VehiclePlant('nominal', t, t.speed_kmh, 1, damper='semi-active', start_at_rest=False))")
     subprocess.run([sys.executable, "-c", probe], cwd=REPO_ROOT, env=dict(os.environ, **GENERIC_CPU),
                    check=True, timeout=600)
 
