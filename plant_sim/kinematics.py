@@ -126,10 +126,9 @@ def solve(axle, deflection_m) -> CornerPoses:
     phi0, gamma0 = lower.angle_at_distance(su, np.array([design_length]), "strut lower joint")
     phi, gamma = lower.angle_at_distance(su, design_length - defl, "strut lower joint")
     a = _pick_branch(phi, gamma, float(phi0[0]), float(gamma0[0]))
-    # LBJ: same rotation about the same axis as SL (its own foot point and radius).
-    lbj_angle = a  # one rigid body: equal rotation angles about the common axis
+    # LBJ turns with SL: one rigid wishbone, one angle about the common axis.
     sl = lower.at(a)
-    lbj = lbj_arm.at(lbj_angle)
+    lbj = lbj_arm.at(a)
     # Upper wishbone angle from the kingpin length.
     phi0, gamma0 = upper.angle_at_distance(np.asarray(axle.LBJ, float), np.array([kingpin]), "upper ball joint")
     phi, gamma = upper.angle_at_distance(lbj, np.full(len(defl), kingpin), "upper ball joint")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import types
 import typing
 from dataclasses import dataclass
 from importlib import resources
@@ -185,7 +186,7 @@ _POINT_NAMES = ("LF", "LR", "UF", "UR", "SU", "SL", "LBJ", "UBJ", "TC")
 
 def _convert(key: str, value: Any, tp: Any) -> Any:
     origin = typing.get_origin(tp)
-    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+    if origin is typing.Union or origin is types.UnionType:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return None if value is None else _convert(key, value, args[0])
     if origin is tuple:
