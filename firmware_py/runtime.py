@@ -531,9 +531,15 @@ class ControllerCore:
 
     def _decide_state(self, t_s: float, safe_causes: list[str], degraded_causes: list[str],
                       strut_valid: list[bool]) -> None:
-        # INIT waits for every input, all four struts and both horizontal accelerations included
+        # INIT waits for every input, all four struts and both horizontal accelerations included,
+        # and for the law's estimates to be trustworthy (its filters past their start-up,
+        # ControlLaw.ready; a law without the notion is always ready).
+        estimates_ready = getattr(self.control_law, "ready", True)
         ready = (strut_valid[0] and strut_valid[1] and strut_valid[2] and strut_valid[3]
-                 and self._accel_xy_valid)
+                 and self._accel_xy_valid and estimates_ready)
+        if not estimates_ready and self.state_machine.state is ControllerState.SAFE:
+            # after a gap in its inputs the law restarts its filters: SAFE lasts their warm-up too
+            safe_causes = safe_causes + ["control law estimates warming up"]
         self.state_machine.decide(t_s, safe_causes, degraded_causes, ready)
 
     def _fault_flags(self, t_s: float) -> Fault:

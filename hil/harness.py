@@ -39,6 +39,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -202,14 +203,17 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                     duration_s: float | None = None, seed: int = 1, *, bus: str = "virtual",
                     channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
                     out_dir: Path | str, tap: Tap | None = None, process_faults=(),
-                    write_report: bool = True, vehicle: str = "nominal", start_at_rest: bool = True) -> dict:
+                    write_report: bool = True, vehicle: str = "nominal", start_at_rest: bool = True,
+                    join_at_s: float | None = None, restarts=()) -> dict:
     """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
     faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
     processes (``hil.faults.process_faults``). ``config`` is the controller's; the plant is the
     vehicle as built, ``vehicle`` (a ``plant_sim.params`` preset or TOML file). The vehicle starts
     at rest before the track (``start_at_rest=False``: at speed on the track's start from t = 0,
     for studies of a vehicle already driving); ``duration_s`` is the time from when it reaches
-    the track."""
+    the track. Virtual bus: ``join_at_s`` starts the controller while the vehicle already drives,
+    ``restarts`` ((killed, restarted) pairs) kill and restart it in-process (simulation times),
+    and the plant's truth is written to ``out_dir/truth.npz`` (``hil.truth``)."""
     from plant_sim.params import load_vehicle  # noqa: PLC0415
     from plant_sim.vehicle import drive_profile  # noqa: PLC0415
     check_controller(controller)
@@ -233,13 +237,20 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
             raise ValueError("--realtime needs separate processes (--bus udp_multicast or socketcan)")
         if process_faults:
             raise ValueError("kill-restart needs separate processes (--bus udp_multicast or socketcan)")
+        from hil.truth import TruthRecorder  # noqa: PLC0415
+        truth = TruthRecorder(float(config.runtime.period_s))
         record, lockstep = _run_virtual(config, controller, track_obj, speed, duration, seed,
-                                        channel, log_path, tap, vehicle_params, start_at_rest)
+                                        channel, log_path, tap, vehicle_params, start_at_rest,
+                                        lifetimes=controller_lifetimes(join_at_s, restarts), truth=truth)
+        truth.save(out_dir / "truth.npz")
         timing_kwargs = {"timing_basis": TIMING_BASIS_LOCKSTEP,
                          "cycle_lateness_s": lockstep["lateness_s"], "overruns": lockstep["overruns"]}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(lockstep["wallclock"], indent=1), "utf-8")
     else:
         from hil.processes import run_separate_processes  # noqa: PLC0415
+        if join_at_s is not None or restarts:
+            raise ValueError("--join-at and --restart-at run on the virtual bus (across processes: "
+                             "--fault kill-restart@T+D)")
         if tap is not None:
             raise ValueError("the fault-injection tap works on the virtual bus only")
         record, processes = run_separate_processes(config, controller, track, speed, duration, seed,
@@ -283,8 +294,30 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     return result
 
 
+def controller_lifetimes(join_at_s: float | None = None, restarts=()) -> list[tuple[float, float]]:
+    """[(start, end), ...]: when a controller instance runs (simulation s). ``join_at_s``: the
+    first one starts while the vehicle already drives; ``restarts``: (killed, restarted) pairs,
+    each ending one instance (no fail-safe frame, as a crash) and starting a fresh one."""
+    start = 0.0 if join_at_s is None else float(join_at_s)
+    if not (start >= 0.0 and math.isfinite(start)):
+        raise ValueError(f"join time {join_at_s} must be a finite time >= 0 s")
+    out = []
+    for killed, restarted in sorted((float(k), float(r)) for k, r in restarts):
+        if not (start < killed <= restarted):
+            raise ValueError(f"restart {killed:g}+{restarted - killed:g} s must lie after the controller's "
+                             f"start at {start:g} s, its restart not before its kill")
+        out.append((start, killed))
+        start = restarted
+    out.append((start, math.inf))
+    return out
+
+
 def _run_virtual(config, controller: str, track_obj, speed: float, duration: float, seed: int,
-                 channel: str | None, log_path: Path, tap: Tap | None, vehicle, start_at_rest: bool = True):
+                 channel: str | None, log_path: Path, tap: Tap | None, vehicle, start_at_rest: bool = True, *,
+                 lifetimes=((0.0, math.inf),), truth=None, on_cycle=None):
+    """``lifetimes``: see ``controller_lifetimes`` (frames reach no controller outside them);
+    ``truth``: a ``hil.truth.TruthRecorder`` sampled every control period; ``on_cycle(t, core)``
+    after every controller cycle (in-process probes of the controller, e.g. its estimates)."""
     from firmware_py.runtime import ControllerCore  # noqa: PLC0415
     from firmware_py.scheduler import FrameTrigger  # noqa: PLC0415
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
@@ -296,10 +329,9 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
     plant = VehiclePlant(vehicle, track_obj, speed, seed, damper=plant_damper_for(controller),
                          record_hz=RECORD_HZ, mode_request=int(mode), fixed_current_A=fixed_current_of(controller),
                          start_at_rest=start_at_rest)
-    trigger = None
-    if active:
-        core = ControllerCore(config, mode=mode)
-        trigger = FrameTrigger(core, period)
+    core = trigger = None
+    pending_lifetimes = list(lifetimes) if active else []
+    alive_until = -math.inf
     counter = TapCounter(tap) if tap is not None else None
 
     channel = channel or f"hil-{os.getpid()}-{next(_channel_ids)}"
@@ -321,6 +353,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
                 to_ctrl.push(out)
         for msg in to_ctrl.pop_due(t_now):
             writer.on_message_received(_log_copy(msg, is_rx=True))
+            if trigger is None:
+                continue      # on the wire, but no controller runs to receive it
             t0 = time.perf_counter()
             cycles = trigger.feed_message(msg)
             if cycles:
@@ -329,6 +363,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
 
     def send_cycles(cycles) -> None:
         for t_cycle, frames in cycles:
+            if on_cycle is not None:
+                on_cycle(t_cycle, core)
             lateness.append(0.0)
             for frame_id, data in frames:
                 msg = _message(frame_id, data, t_cycle)
@@ -352,18 +388,27 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
             t_cycle = k * period
             t_next = (k + 1) * period
             # sensor_frames advances the plant to this cycle's sampling instant itself
+            if trigger is not None and t_cycle >= alive_until - 1e-9:
+                core = trigger = None     # killed: no fail-safe frame, the drivers time out
+            if trigger is None and pending_lifetimes and t_cycle >= pending_lifetimes[0][0] - 1e-9:
+                alive_until = pending_lifetimes.pop(0)[1]
+                core = ControllerCore(config, mode=mode)
+                trigger = FrameTrigger(core, period)
             for msg in plant.sensor_frames(t_cycle):
                 msg.channel = LOG_CHANNEL
                 plant_bus.send(msg)
                 if not active:
                     writer.on_message_received(_log_copy(msg, is_rx=True))
+            if truth is not None:
+                truth.sample(plant)
             if active:
                 deliver_to_controller(t_next)
-                t0 = time.perf_counter()
-                cycles = trigger.advance_to(t_next)
-                if cycles:
-                    compute_s.append(time.perf_counter() - t0)
-                send_cycles(cycles)
+                if trigger is not None:
+                    t0 = time.perf_counter()
+                    cycles = trigger.advance_to(t_next)
+                    if cycles:
+                        compute_s.append(time.perf_counter() - t0)
+                    send_cycles(cycles)
                 deliver_to_plant(t_next)
         plant.advance(n_steps * period)
     finally:

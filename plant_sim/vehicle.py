@@ -404,6 +404,12 @@ class VehiclePlant:
     def time_s(self) -> float:
         return self.steps * self.step_s
 
+    @property
+    def commanded_currents_A(self) -> tuple[float, float, float, float]:
+        """The current command in force at the damper drivers now (A, fl fr rl rr; the
+        de-energised current after a driver timeout)."""
+        return self._current_command_values
+
     def _kernel_args(self):
         """(P, kin, damper_table, road): the arrays every kernel entry point takes."""
         return self.params, self._kin, self._damper_params, self._road

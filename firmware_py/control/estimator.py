@@ -42,6 +42,10 @@ import math
 from firmware_py.control.allocation import invert_in_place
 from firmware_py.control.filters import FirstOrderFilter
 
+# Time from the first sample until the heave estimate counts as trustworthy (module docstring,
+# "Start-up").
+HEAVE_WARM_UP_S = 0.4
+
 NO_CORNER_LOST = -1
 SEVERAL_CORNERS_LOST = 4
 
@@ -73,14 +77,45 @@ def attitude_plane_operator(arm_x, arm_y, lost: int) -> tuple[tuple[float, ...],
     return tuple(op[1]), tuple(op[2])
 
 
+class HeaveVelocityFilter:
+    """ż = s / (s + w_h)² · a_v: a high-pass then a leaky integrator, both at the nominal corner,
+    started from the prior "no sensor offset, no velocity" (see the module docstring, "Start-up").
+    ``ready`` after ``warm_up_s`` of samples."""
+
+    __slots__ = ("_hp", "_int", "_n_warm_up", "samples")
+
+    def __init__(self, corner_hz: float, period_s: float, warm_up_s: float):
+        self._hp = FirstOrderFilter.high_pass(corner_hz, period_s)
+        self._int = FirstOrderFilter.leaky_integrator(corner_hz, period_s)
+        self._n_warm_up = int(round(warm_up_s / period_s))
+        self.reset()
+
+    @property
+    def ready(self) -> bool:
+        return self.samples >= self._n_warm_up
+
+    def reset(self) -> None:
+        # Input and output zero "before" the first sample: the first acceleration is motion, not
+        # the accelerometer's offset, and the body starts at the mean velocity of a drive, 0.
+        self._hp.set_state(0.0, 0.0)
+        self._int.set_state(0.0, 0.0)
+        self.samples = 0
+
+    def update(self, a_v: float) -> float:
+        if self.samples < self._n_warm_up:
+            self.samples += 1
+        return self._int.update(self._hp.update(a_v))
+
+
 class BodyStateEstimator:
     __slots__ = ("gravity", "imu_x", "imu_y", "imu_z", "_attitude_w", "_plane_ops",
-                 "_dp", "_dq", "_dr", "_roll_lp", "_pitch_lp", "_heave_hp", "_heave_int",
+                 "_dp", "_dq", "_dr", "_roll_lp", "_pitch_lp", "_heave",
                  "roll_rate", "pitch_rate", "yaw_rate", "roll", "pitch", "roll_strut", "pitch_strut",
                  "vertical_accel", "heave_velocity", "_primed")
 
     def __init__(self, *, gravity: float, imu_position_m, design_arm_x, design_arm_y, period_s: float,
-                 heave_corner_hz: float, attitude_corner_hz: float, derivative_corner_hz: float):
+                 heave_corner_hz: float, attitude_corner_hz: float, derivative_corner_hz: float,
+                 heave_warm_up_s: float = HEAVE_WARM_UP_S):
         self.gravity = float(gravity)
         self.imu_x, self.imu_y, self.imu_z = (float(v) for v in imu_position_m)
         self._attitude_w = 2.0 * math.pi * attitude_corner_hz
@@ -91,17 +126,22 @@ class BodyStateEstimator:
         self._dr = FirstOrderFilter.derivative(derivative_corner_hz, period_s)
         self._roll_lp = FirstOrderFilter.low_pass(attitude_corner_hz, period_s)
         self._pitch_lp = FirstOrderFilter.low_pass(attitude_corner_hz, period_s)
-        self._heave_hp = FirstOrderFilter.high_pass(heave_corner_hz, period_s)
-        self._heave_int = FirstOrderFilter.leaky_integrator(heave_corner_hz, period_s)
+        self._heave = HeaveVelocityFilter(heave_corner_hz, period_s, heave_warm_up_s)
         self.reset()
 
     def reset(self) -> None:
-        for f in (self._dp, self._dq, self._dr, self._roll_lp, self._pitch_lp, self._heave_hp, self._heave_int):
+        for f in (self._dp, self._dq, self._dr, self._roll_lp, self._pitch_lp, self._heave):
             f.reset()
         self.roll_rate = self.pitch_rate = self.yaw_rate = 0.0
         self.roll = self.pitch = self.roll_strut = self.pitch_strut = 0.0
         self.vertical_accel = self.heave_velocity = 0.0
         self._primed = False
+
+    @property
+    def ready(self) -> bool:
+        """The estimates no longer rest on start-up assumptions: the heave chain has run its
+        warm-up and the rate derivatives (lever arm) have their second sample."""
+        return self._heave.ready and self._dp.ready
 
     def update(self, accel, rates, wheel_travel, lost: int) -> None:
         """One sample: specific force at the IMU (3), body rates (3), wheel travels (4, bump +),
@@ -141,7 +181,7 @@ class BodyStateEstimator:
         a_v = (-math.sin(pitch) * fx + math.sin(roll) * cos_pitch * fy + math.cos(roll) * cos_pitch * fz
                - self.gravity)
         self.vertical_accel = a_v
-        self.heave_velocity = self._heave_int.update(self._heave_hp.update(a_v))
+        self.heave_velocity = self._heave.update(a_v)
 
 
 class StrutVelocityEstimator:
@@ -152,6 +192,12 @@ class StrutVelocityEstimator:
         self._was_valid = [False, False, False, False]
         self.deflection_rate = [0.0, 0.0, 0.0, 0.0]
         self.deflection_held = [0.0, 0.0, 0.0, 0.0]
+
+    @property
+    def ready(self) -> bool:
+        """Every corner valid now has a deflection rate from two samples (not a start-up 0)."""
+        was_valid, filters = self._was_valid, self._filters
+        return all(filters[j].ready for j in range(4) if was_valid[j])
 
     def reset(self) -> None:
         for j in range(4):

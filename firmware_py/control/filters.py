@@ -12,9 +12,15 @@ equation is
 
     y_k = n0 x_k + n1 x_{k-1} - d1 y_{k-1}
 
-The first sample initialises the state as if the input had been constant at that value forever
-(output = DC gain x first input), so a filter never produces a start-up kick: a derivative or a
-high-pass starts at 0, a low-pass at the input.
+Start-up (no filter assumes rest). A filter started on a signal already in motion knows nothing
+of its past. ``FirstOrderFilter`` starts from the steady state of the motion its first samples
+show: the first sample gives the constant-input output ``H(0) x`` (provisional), the second
+re-primes on the ramp through both samples, ``y = H(0) x + H'(0) r`` with ``r`` their slope and
+``H'(0) = (b1 w - b0) / w^2`` (the Tustin filter's exact steady state on a ramp): a derivative
+starts at the finite difference, a low-pass at the input minus its lag ``r / w``. ``ready`` is
+True from the second sample. Filters whose corner lies far below the motion (the heave chain's
+high-pass and leaky integrator) must not take any sample for a steady state: the estimator
+starts them from an explicit prior state (``set_state``).
 
 The objects are small (``__slots__``), allocated once and updated in place on the hot path.
 """
@@ -38,17 +44,19 @@ def bilinear_first_order(b1: float, b0: float, corner_rad_per_s: float,
 
 
 class FirstOrderFilter:
-    """``y_k = n0 x_k + n1 x_{k-1} - d1 y_{k-1}`` with a kick-free first sample."""
+    """``y_k = n0 x_k + n1 x_{k-1} - d1 y_{k-1}``, primed on its first two samples (see above)."""
 
-    __slots__ = ("n0", "n1", "d1", "dc_gain", "x_prev", "y", "primed")
+    __slots__ = ("n0", "n1", "d1", "dc_gain", "ramp_gain", "period_s", "x_prev", "y", "stage")
 
     def __init__(self, b1: float, b0: float, corner_hz: float, period_s: float):
         w = 2.0 * math.pi * corner_hz
         self.n0, self.n1, self.d1 = bilinear_first_order(b1, b0, w, period_s)
         self.dc_gain = b0 / w
+        self.ramp_gain = (b1 * w - b0) / (w * w)
+        self.period_s = float(period_s)
         self.x_prev = 0.0
         self.y = 0.0
-        self.primed = False
+        self.stage = 0     # samples seen, up to 2 (primed)
 
     @classmethod
     def low_pass(cls, corner_hz: float, period_s: float) -> "FirstOrderFilter":
@@ -70,30 +78,38 @@ class FirstOrderFilter:
         """``w s / (s + w)``: a derivative band-limited at ``w``; lag 1/w at low frequency."""
         return cls(2.0 * math.pi * corner_hz, 0.0, corner_hz, period_s)
 
+    @property
+    def ready(self) -> bool:
+        """True once the output no longer rests on a start-up assumption."""
+        return self.stage >= 2
+
     def reset(self) -> None:
         self.x_prev = 0.0
         self.y = 0.0
-        self.primed = False
+        self.stage = 0
 
     def update(self, x: float) -> float:
-        if self.primed:
+        if self.stage >= 2:
             y = self.n0 * x + self.n1 * self.x_prev - self.d1 * self.y
-        else:
+        elif self.stage == 0:
             y = self.dc_gain * x
-            self.primed = True
+            self.stage = 1
+        else:
+            y = self.dc_gain * x + self.ramp_gain * (x - self.x_prev) / self.period_s
+            self.stage = 2
         self.x_prev = x
         self.y = y
         return y
 
     def set_state(self, x_prev: float, y: float) -> None:
-        """Start from a given previous input and output (an initial condition other than DC)."""
+        """Start from a given previous input and output (an initial condition known otherwise)."""
         self.x_prev = x_prev
         self.y = y
-        self.primed = True
+        self.stage = 2
 
     def restart(self, x: float) -> float:
         """Re-initialise on ``x`` as on a first sample (after a gap in a signal)."""
-        self.primed = False
+        self.stage = 0
         return self.update(x)
 
 

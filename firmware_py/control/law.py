@@ -155,6 +155,12 @@ class ControlLaw:
         self._have_previous = False
         self._lost = NO_CORNER_LOST
 
+    @property
+    def ready(self) -> bool:
+        """The estimates are trustworthy: no filter output rests on a start-up assumption any
+        more (the runtime stays in INIT until then)."""
+        return self.body.ready and self.struts.ready
+
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget all filter state: the next sample initialises the filters (no start-up kick)."""

@@ -1,0 +1,181 @@
+"""Join while driving: a controller that starts (or is restarted) while the vehicle already drives
+a rough road, against one that ran all along, both scored against the plant's truth.
+
+``python -m hil join [--track iso-rough] [--seed 1] [--join 6 --join 11 --join 16] [--out DIR]``
+runs, in the in-process lockstep harness (virtual bus, real frames, the project's own plant):
+
+- the uninterrupted drive (the controller from t = 0);
+- per join time T, a drive whose controller starts at T (before it no controller runs: the
+  damper drivers stay de-energised, as in a vehicle whose ECU boots late), and, with
+  ``--restart-gap G``, a drive whose controller is killed at T - G and restarted at T (no
+  fail-safe frame: the drivers hold, then de-energise).
+
+Each drive is scored in the window [T + delay, T + delay + window] (default delay 2 s: the
+target is a joined controller as good as the uninterrupted one within 2 s of its first frames)
+against its own truth (``hil.truth``): every drive's plant follows its own commands, so each is
+compared with what was ideal on its own trajectory.
+
+- ``decision_correlation``: Pearson correlation, pooled over the four corners, between the
+  current command in force at the drivers (``current_commanded`` of the next truth row: the
+  command the cycle computed from these sensors) and the ideal skyhook decision
+  ``hil.truth.ideal_skyhook_decision`` (+1 firm, -1 soft). A controller that ignores the
+  motion scores 0.
+- ``heave_error_rms``: RMS of the controller's heave-velocity estimate (an in-process probe of
+  its control law) minus the true CG heave velocity; ``heave_rms``: RMS of the latter.
+
+The result (``join.json``) lists every drive's figures and, per join, the differences to the
+uninterrupted drive in the same window.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hil.harness import _run_virtual, controller_lifetimes, resolve_run
+from hil.truth import TruthRecorder, ideal_skyhook_decision
+
+DEFAULT_JOINS_S = (6.0, 11.0, 16.0)
+DEFAULT_DELAY_S = 2.0
+DEFAULT_WINDOW_S = 4.0
+
+
+@dataclass
+class Drive:
+    """One drive's truth (``hil.truth`` keys) and the controller's per-cycle probe."""
+    truth: dict
+    cycle_t: np.ndarray          # controller cycle times, s
+    heave_estimate: np.ndarray   # the law's heave velocity estimate after each cycle, m/s (NaN: no law)
+    state: np.ndarray            # ControllerState value after each cycle
+
+
+def drive(config, *, track: str = "iso-rough", speed_kmh: float | None = None, duration_s: float = 24.0,
+          seed: int = 1, controller: str = "sky-ra", join_at_s: float | None = None, restarts=()) -> Drive:
+    """One closed-loop drive in the lockstep harness (frames on a private virtual bus)."""
+    track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
+    period = float(config.runtime.period_s)
+    truth = TruthRecorder(period)
+    cycle_t: list[float] = []
+    heave: list[float] = []
+    state: list[int] = []
+
+    def probe(t_s: float, core) -> None:
+        law = core.control_law
+        cycle_t.append(t_s)
+        heave.append(law.body.heave_velocity if law is not None else math.nan)
+        state.append(int(core.state))
+
+    with tempfile.TemporaryDirectory(prefix="hil-join-") as tmp:
+        _run_virtual(config, controller, track_obj, speed, duration, seed, None, Path(tmp) / "can.log", None,
+                     lifetimes=controller_lifetimes(join_at_s, restarts), truth=truth, on_cycle=probe)
+    return Drive(truth.arrays(), np.asarray(cycle_t), np.asarray(heave), np.asarray(state, int))
+
+
+def score(run: Drive, t0_s: float, t1_s: float) -> dict:
+    """The window's figures (see the module docstring); the window is of sensor sampling times."""
+    truth = run.truth
+    t = truth["t"]
+    rows = np.flatnonzero((t >= t0_s) & (t < t1_s) & (np.arange(t.size) + 1 < t.size))
+    if rows.size < 2:
+        raise ValueError(f"window [{t0_s:g}, {t1_s:g}) s holds no cycles of this drive")
+    ideal = ideal_skyhook_decision(truth)[rows]
+    command = truth["current_commanded"][rows + 1]
+    if np.ptp(command) == 0.0:
+        correlation = 0.0      # a constant command follows nothing
+    else:
+        correlation = float(np.corrcoef(command.ravel(), ideal.ravel())[0, 1])
+    out = {"window_s": [round(t0_s, 6), round(t1_s, 6)], "decision_correlation": correlation,
+           "heave_rms": float(np.sqrt(np.mean(truth["zdot"][rows] ** 2)))}
+    # The cycle that used row k's sensors is the next grid time after their sampling instant.
+    period = float(truth["period_s"])
+    index = np.minimum(np.searchsorted(run.cycle_t, t[rows]), max(run.cycle_t.size - 1, 0))
+    used = (run.cycle_t.size > 0) & (np.abs(run.cycle_t[index] - t[rows]) < period)
+    estimate = run.heave_estimate[index] if run.cycle_t.size else np.zeros(0)
+    if run.cycle_t.size and used.all() and np.isfinite(estimate).all():
+        out["heave_error_rms"] = float(np.sqrt(np.mean((estimate - truth["zdot"][rows]) ** 2)))
+    else:
+        out["heave_error_rms"] = None     # the controller did not run through the whole window
+    return out
+
+
+def first_active_s(run: Drive, after_s: float) -> float | None:
+    """Time of the first cycle at or after ``after_s`` in ACTIVE or DEGRADED."""
+    from firmware_py.types import ControllerState  # noqa: PLC0415
+    running = (run.state == int(ControllerState.ACTIVE)) | (run.state == int(ControllerState.DEGRADED))
+    hits = np.flatnonzero(running & (run.cycle_t >= after_s - 1e-9))
+    return float(run.cycle_t[hits[0]]) if hits.size else None
+
+
+def join_experiment(config, *, track: str = "iso-rough", speed_kmh: float | None = None, seed: int = 1,
+                    joins_s=DEFAULT_JOINS_S, delay_s: float = DEFAULT_DELAY_S, window_s: float = DEFAULT_WINDOW_S,
+                    restart_gap_s: float | None = None, controller: str = "sky-ra") -> dict:
+    joins = sorted(float(j) for j in joins_s)
+    if not joins or joins[0] <= 0.0:
+        raise ValueError("join times must be > 0 s (the controller joins a vehicle already driving)")
+    duration = joins[-1] + delay_s + window_s + 0.1
+    common = {"track": track, "speed_kmh": speed_kmh, "duration_s": duration, "seed": seed,
+              "controller": controller}
+    base = drive(config, **common)
+    result = {"track": track, "seed": seed, "controller": controller, "delay_s": delay_s,
+              "window_s": window_s, "joins": []}
+    scenarios = [("join", None)] + ([("restart", float(restart_gap_s))] if restart_gap_s is not None else [])
+    for join in joins:
+        t0, t1 = join + delay_s, join + delay_s + window_s
+        entry = {"join_s": join, "uninterrupted": score(base, t0, t1)}
+        for name, gap in scenarios:
+            if gap is None:
+                run = drive(config, join_at_s=join, **common)
+            else:
+                run = drive(config, restarts=[(join - gap, join)], **common)
+            figures = score(run, t0, t1)
+            active = first_active_s(run, join)
+            figures["active_after_s"] = None if active is None else round(active - join, 6)
+            figures["decision_correlation_minus_uninterrupted"] = (
+                figures["decision_correlation"] - entry["uninterrupted"]["decision_correlation"])
+            if figures["heave_error_rms"] is not None and entry["uninterrupted"]["heave_error_rms"]:
+                figures["heave_error_ratio_to_uninterrupted"] = (
+                    figures["heave_error_rms"] / entry["uninterrupted"]["heave_error_rms"])
+            entry[name] = figures
+        result["joins"].append(entry)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hil join", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--track", default="iso-rough")
+    parser.add_argument("--speed-kmh", type=float, default=None)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--join", type=float, action="append", default=None, metavar="T",
+                        help=f"join time in s (repeatable; default {' '.join(f'{j:g}' for j in DEFAULT_JOINS_S)})")
+    parser.add_argument("--delay", type=float, default=DEFAULT_DELAY_S, help="window start after the join [s]")
+    parser.add_argument("--window", type=float, default=DEFAULT_WINDOW_S, help="window length [s]")
+    parser.add_argument("--restart-gap", type=float, default=None, metavar="G",
+                        help="also kill the controller G s before each join time and restart it at it")
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--out", type=Path, default=None, help="directory for join.json")
+    args = parser.parse_args(argv)
+    from firmware_py.config import ConfigError, load_config  # noqa: PLC0415
+    try:
+        config = load_config(args.config)
+        result = join_experiment(config, track=args.track, speed_kmh=args.speed_kmh, seed=args.seed,
+                                 joins_s=args.join or DEFAULT_JOINS_S, delay_s=args.delay, window_s=args.window,
+                                 restart_gap_s=args.restart_gap)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result, indent=1)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "join.json").write_text(text + "\n", "utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
