@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.control.estimator import (NO_CORNER_LOST, SEVERAL_CORNERS_LOST, BodyStateEstimator,
+from firmware_py.control.estimator import (HEAVE_WARM_UP_S, NO_CORNER_LOST, SEVERAL_CORNERS_LOST, BodyStateEstimator,
                                            StrutVelocityEstimator, attitude_plane_operator, lost_corner_index)
 from firmware_py.control.filters import first_order_response
 
@@ -136,15 +136,70 @@ def test_attitude_plane_from_three_or_four_corners(lost):
     assert sum(a * b for a, b in zip(roll_row, travel_seen)) == pytest.approx(phi, abs=1e-12)
 
 
-def test_no_start_up_kick():
+def test_start_up_takes_the_first_samples_for_motion_not_for_a_steady_state():
     body = make_body()
     struts = StrutVelocityEstimator(period_s=T, corner_hz=20.0)
     body.update((0.3, -0.2, G + 0.4), (0.05, -0.03, 0.02), (0.01, 0.02, -0.01, 0.0), NO_CORNER_LOST)
     struts.update((0.03, -0.02, 0.05, 0.0), (True, True, True, True))
-    assert body.heave_velocity == 0.0
+    # The first vertical acceleration is motion over the first half period (no sensor offset,
+    # no velocity before it), not the accelerometer's offset.
+    assert 0.0 < body.heave_velocity < body.vertical_accel * T
     assert body.roll != 0.0  # strut attitude, not p / w_a
     assert body.roll == pytest.approx(body.roll_strut)
-    assert struts.deflection_rate == [0.0, 0.0, 0.0, 0.0]
+    assert struts.deflection_rate == [0.0, 0.0, 0.0, 0.0] and not struts.ready
+    struts.update((0.031, -0.02, 0.05, 0.0), (True, True, True, True))
+    assert struts.ready
+    assert struts.deflection_rate[0] == pytest.approx(0.1, rel=1e-9)   # the finite difference, at once
+    assert not body.ready
+
+
+def test_ready_after_the_warm_up():
+    body = make_body()
+    n = round(HEAVE_WARM_UP_S / T)
+    for k in range(n):
+        assert not body.ready
+        body.update((0.0, 0.0, G), (0.0, 0.0, 0.0), (0.0,) * 4, NO_CORNER_LOST)
+    assert body.ready
+    body.reset()
+    assert not body.ready
+
+
+def _heave_oscillation(body, k_range, phase, amplitude=0.02, frequency_hz=1.0):
+    omega = 2 * math.pi * frequency_hz
+    true, estimate = [], []
+    for k in k_range:
+        arg = omega * k * T + phase
+        z = amplitude * math.sin(arg)
+        body.update((0.0, 0.0, G - amplitude * omega * omega * math.sin(arg)), (0.0, 0.0, 0.0), (-z,) * 4,
+                    NO_CORNER_LOST)
+        true.append(amplitude * omega * math.cos(arg))
+        estimate.append(body.heave_velocity)
+    return np.array(true), np.array(estimate)
+
+
+@pytest.mark.parametrize("phase", [math.pi / 2, 1.0, 0.0, -2.0])
+def test_started_mid_oscillation_the_heave_estimate_is_good_within_2_s(phase):
+    # Started at the peak acceleration (phase pi/2), the former start-up took 0.79 m/s² for the
+    # accelerometer's offset: 7 times the velocity amplitude of error over 2...4 s.
+    amplitude_v = 0.02 * 2 * math.pi
+    reference = make_body()
+    _heave_oscillation(reference, range(-6000, 0), phase)
+    true, joined = _heave_oscillation(make_body(), range(0, 400), phase)
+    _, uninterrupted = _heave_oscillation(reference, range(0, 400), phase)
+    error = np.sqrt(np.mean((joined[200:] - true[200:]) ** 2))
+    error_uninterrupted = np.sqrt(np.mean((uninterrupted[200:] - true[200:]) ** 2))
+    assert error < 0.2 * amplitude_v
+    assert error < 2.0 * error_uninterrupted
+
+
+def test_a_joined_estimator_becomes_the_uninterrupted_one():
+    # Steady state: the nominal filter, bit for bit in its coefficients; the start only leaves a
+    # transient that decays with the double corner.
+    reference = make_body()
+    _heave_oscillation(reference, range(-6000, 0), 1.0)
+    _, joined = _heave_oscillation(make_body(), range(0, 9000), 1.0)
+    _, uninterrupted = _heave_oscillation(reference, range(0, 9000), 1.0)
+    assert abs(joined[-1] - uninterrupted[-1]) < 1e-6 * 0.02 * 2 * math.pi
 
 
 def test_strut_velocity_sign_amplitude_and_lag():

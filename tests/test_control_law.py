@@ -146,9 +146,10 @@ def test_deterministic_and_reset_reproduces():
 def test_no_start_up_kick():
     law = make_law()
     out = law.step(inputs((0.05, -0.03, 0.02, 0.04), (0.5, -0.3, G + 1.0), (0.0, 0.0, 0.0)), RA)
+    assert not law.ready
     assert out.v_rel_m_per_s == [0.0] * 4
-    assert out.heave_velocity_m_per_s == 0.0
-    assert out.force_demand_N == [0.0] * 4
+    # the first acceleration (about 1 m/s²) is motion over half a period, not a steady state
+    assert 0.0 < out.heave_velocity_m_per_s < 1.1 * law.period_s / 2
 
 
 def test_observe_keeps_filters_warm():

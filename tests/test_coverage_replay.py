@@ -373,8 +373,9 @@ def test_cli_text_summary_warnings_and_compare(tmp_path, capsys):
 
 
 def test_summary_reports_the_fault_flags_by_name(tmp_path, config):
-    frames = [f for f in sensor_frames(60) if not (20 <= round((f[0] - T0) / PERIOD) < 30
-                                                   and f[1] == IMU_RATE)]
+    # the loss after INIT (the estimates' warm-up), so that it is a fault of a running controller
+    frames = [f for f in sensor_frames(100) if not (60 <= round((f[0] - T0) / PERIOD) < 70
+                                                    and f[1] == IMU_RATE)]
     path = tmp_path / "in.log"
     path.write_text(candump_lines(frames))
     result = rp.replay(path, None, config)
@@ -384,7 +385,7 @@ def test_summary_reports_the_fault_flags_by_name(tmp_path, config):
     assert info["faults"]["status_flag_cycles"].get("IMU_TIMEOUT", 0) > 0 or any(
         "IMU" in name for name in info["faults"]["status_flag_cycles"])
     assert any(tr["to"] == "SAFE" for tr in info["transitions"])
-    assert info["frames"]["received_by_id"][f"0x{STRUT_POS:03X}"] == 60
-    assert info["frames"]["received_by_id"][f"0x{SUSP_MODE_REQ:03X}"] == 6
-    assert info["frames"]["received_by_id"][f"0x{IMU_ACCEL:03X}"] == 60
+    assert info["frames"]["received_by_id"][f"0x{STRUT_POS:03X}"] == 100
+    assert info["frames"]["received_by_id"][f"0x{SUSP_MODE_REQ:03X}"] == 10
+    assert info["frames"]["received_by_id"][f"0x{IMU_ACCEL:03X}"] == 100
     assert not math.isnan(info["log_time"]["duration_s"])
