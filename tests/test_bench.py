@@ -24,9 +24,13 @@ def config():
     return load_config()
 
 
+# Enough cycles to pass INIT (the estimates' warm-up, 0.4 s): every stage of the law is timed.
+BENCH_CYCLES = 60
+
+
 @pytest.fixture(scope="module")
 def result(config):
-    return bench.run_benchmark(config, cycles=12, replay_minutes=0.05, plant_seconds=0.3,
+    return bench.run_benchmark(config, cycles=BENCH_CYCLES, replay_minutes=0.05, plant_seconds=0.3,
                                repeats=1, apply_settings=False)
 
 
@@ -36,7 +40,7 @@ def _is_number(value) -> bool:
 
 def test_loop_figures_for_trigger_and_baseline(result):
     for section in (result["loop"], result["loop"]["baseline_naive"]):
-        assert section["cycles"] == 12
+        assert section["cycles"] == BENCH_CYCLES
         assert isinstance(section["overruns"], int) and section["overruns"] >= 0
         for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "drift_ppm"):
             assert _is_number(section[key]), key
@@ -107,7 +111,7 @@ def test_every_stage_is_timed_and_the_stages_add_up(config):
     """On traffic where the controller runs ACTIVE every stage's hook is called by the core
     (a stage reading 0 means the core no longer calls what is wrapped), and the exclusive stages
     add up to the instrumented on_frame + cycle time."""
-    traffic = bench.record_sensor_traffic(config, 0.3, seed=2)
+    traffic = bench.record_sensor_traffic(config, 1.0, seed=2)   # mostly past INIT (the warm-up)
     out = bench.bench_stages(config, traffic, traffic.cycles)
     assert out["controller_states"].get("ACTIVE", 0) > 0
     assert out["stages_not_timed"] == []
