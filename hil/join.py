@@ -56,8 +56,11 @@ class Drive:
 
 
 def drive(config, *, track: str = "iso-rough", speed_kmh: float | None = None, duration_s: float = 24.0,
-          seed: int = 1, controller: str = "sky-ra", join_at_s: float | None = None, restarts=()) -> Drive:
-    """One closed-loop drive in the lockstep harness (frames on a private virtual bus)."""
+          seed: int = 1, controller: str = "sky-ra", join_at_s: float | None = None, restarts=(),
+          vehicle: str = "nominal") -> Drive:
+    """One closed-loop drive in the lockstep harness (frames on a private virtual bus);
+    ``vehicle``: the plant's vehicle as built (a ``plant_sim.params`` preset or TOML file)."""
+    from plant_sim.params import load_vehicle  # noqa: PLC0415
     track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
     period = float(config.runtime.period_s)
     truth = TruthRecorder(period)
@@ -72,7 +75,10 @@ def drive(config, *, track: str = "iso-rough", speed_kmh: float | None = None, d
         state.append(int(core.state))
 
     with tempfile.TemporaryDirectory(prefix="hil-join-") as tmp:
+        # The vehicle drives at speed on the track from t = 0 (start_at_rest=False): every join
+        # time lies on the rough road.
         _run_virtual(config, controller, track_obj, speed, duration, seed, None, Path(tmp) / "can.log", None,
+                     load_vehicle(vehicle), False,
                      lifetimes=controller_lifetimes(join_at_s, restarts), truth=truth, on_cycle=probe)
     return Drive(truth.arrays(), np.asarray(cycle_t), np.asarray(heave), np.asarray(state, int))
 

@@ -81,7 +81,8 @@ def test_commands_are_fail_safe_until_active(config):
 
 
 def test_hil_run_writes_the_truth_beside_the_metrics(config, tmp_path):
-    run_closed_loop(config, "sky-ra", "iso-rough", duration_s=2.0, seed=1, out_dir=tmp_path, write_report=False)
+    run_closed_loop(config, "sky-ra", "iso-rough", duration_s=2.0, seed=1, out_dir=tmp_path, write_report=False,
+                    start_at_rest=False)
     assert (tmp_path / "metrics.json").exists()
     truth = load_truth(tmp_path / "truth.npz")
     assert set(KEYS) <= set(truth)
