@@ -785,7 +785,10 @@ class Runner:
                          f"({self.bus_reopen_failures} failed attempt(s) while the device was gone)")
         lines.append("states:     " + ", ".join(f"{ControllerState(s).name} {n}"
                                                for s, n in sorted(stats.state_cycles.items()) if n) + " cycles")
-        for tr in core.transitions:
+        shown = list(core.transitions)
+        if core.transition_count > len(shown):
+            lines.append(f"  ({core.transition_count} transitions in all; the last {len(shown)}:)")
+        for tr in shown:
             lines.append(f"  t={tr.t_s - self.t_origin:7.3f} s {tr.from_state.name} -> {tr.to_state.name}: {tr.cause}")
         e2e = {f"0x{i:03X}": {k: v for k, v in vars(c).items() if v and k != "ok"}
                for i, c in sorted(stats.e2e.items())}

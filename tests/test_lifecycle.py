@@ -747,3 +747,15 @@ def test_stderr_logging_never_waits_for_its_reader():
     finally:
         logger.removeHandler(pump.enqueue)
     assert written[0] == "record 0" and len(written) == 10 - pump.dropped
+
+
+def test_the_summary_says_when_the_transition_history_was_cut():
+    r = runner.Runner(runner.build_parser().parse_args(["--interface", "virtual"]), CONFIG)
+    r.core = runner.ControllerCore(CONFIG)
+    machine = r.core.state_machine
+    machine.history = 3
+    for k in range(10):
+        machine.enter(float(k), ControllerState.SAFE if k % 2 else ControllerState.ACTIVE, f"step {k}")
+    text = r.summary(1.0, None, None)
+    assert "(10 transitions in all; the last 3:)" in text
+    assert "step 9" in text and "step 6" not in text
