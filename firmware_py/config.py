@@ -80,6 +80,25 @@ class DamperConfig:
 
 
 @dataclass(frozen=True)
+class ComfortConfig:
+    """``[controller.comfort]``: the COMFORT_RA law (firmware_py/control/comfort.py)."""
+    zeta_heave: float = spec(0.0, 5.0)
+    zeta_pitch: float = spec(0.0, 5.0)
+    zeta_roll: float = spec(0.0, 5.0, doc="of the roll critical damping with the anti-roll bars (if included)")
+    add_crossover_hz_heave: float = spec(0.0, 20.0, doc="skyhook below, acceleration-driven above; 0 = skyhook only")
+    add_crossover_hz_pitch: float = spec(0.0, 20.0)
+    add_crossover_hz_roll: float = spec(0.0, 20.0)
+    add_gain: float = spec(0.0, 100.0, doc="gain of the acceleration-driven branch relative to the skyhook one")
+    acceleration_filter_hz: float = spec(1.0, 50.0, doc="band limit of the modal and wheel accelerations")
+    saturation_aware: bool = spec(doc="re-allocate a clipped corner's residual over the others, warp zero first")
+    anti_roll_bars_in_roll_damping: bool = spec(doc="roll critical damping on springs, bars and the gravity moment")
+    lift_off_onset: float = spec(0.0, 2.0, doc="tire unloading (fraction of static) where the lift-off guard starts")
+    lift_off_full: float = spec(0.0, 2.0, doc="... and where it is fully ground-hook; <= onset = guard off")
+    end_stop_zone_m: float = spec(0.0, 0.2, doc="last part of the strut stroke where the end-stop guard firms; 0 = off")
+    end_stop_horizon_s: float = spec(0.0, 1.0, doc="the remaining stroke is predicted this far ahead")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     default_mode: str = spec(choices=MODE_CLI_NAMES)
     zeta_heave: float = spec(0.0, 5.0)
@@ -97,6 +116,7 @@ class ControllerConfig:
     coefficient_filter_hz: float = spec(0.0, 40.0, doc="first-order low-pass on the coefficient demand; 0 = off")
     degressive_knee_m_per_s: float = spec(0.0, 5.0, doc="above this |v_rel| the commanded force grows with "
                                           "c_min only (degressive range); 0 = the full linear range")
+    comfort: ComfortConfig = spec(doc="[controller.comfort]: the COMFORT_RA law")
 
 
 @dataclass(frozen=True)

@@ -830,7 +830,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("-o", "--output", required=True,
                         help="frames the controller sends, format from the extension")
     parser.add_argument("--config", help="configuration file (merged over the defaults)")
-    parser.add_argument("--mode", choices=("sky-cg", "sky-ra", "safe"),
+    parser.add_argument("--mode", choices=("sky-cg", "sky-ra", "comfort-ra", "safe"),
                         help="mode until the log's first ModeReq (default: controller.default_mode)")
     parser.add_argument("--compare", metavar="REF",
                         help="compare OUTPUT with a reference output; exit 1 when they differ")

@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML file merged over the shipped defaults")
     p.add_argument("--interface", choices=("socketcan", "virtual", "udp_multicast"))
     p.add_argument("--channel")
-    p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra"),
+    p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra", "comfort-ra"),
                    help="mode until a SUSP_MODE_REQ arrives (default: controller.default_mode)")
     p.add_argument("--trigger", choices=("clock", "frame", "lockstep"), default="clock")
     p.add_argument("--duration", type=float, help="stop after S seconds (default: run until a signal)")

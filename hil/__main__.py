@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra")
+CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra", "comfort-ra")
 BUSES = ("virtual", "udp_multicast", "socketcan")
 
 # Verbs implemented in modules other helpers own: imported only when asked for, so a missing

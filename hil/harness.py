@@ -54,7 +54,7 @@ from hil.record import RunRecord, first_sensor_time, read_bus_trace
 from hil.tap import TO_CONTROLLER, TO_PLANT, Tap, TapCounter
 
 PASSIVE_CONTROLLERS = ("passive", "passive-ride", "passive-handling")
-ACTIVE_CONTROLLERS = ("sky-cg", "sky-ra")
+ACTIVE_CONTROLLERS = ("sky-cg", "sky-ra", "comfort-ra")
 CONTROLLERS = PASSIVE_CONTROLLERS + ACTIVE_CONTROLLERS
 FIXED_PREFIX = "fixed:"
 # The vehicle starts at rest on flat ground and drives onto the track over its ramp; the metrics

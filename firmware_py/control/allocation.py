@@ -293,3 +293,127 @@ class ForceAllocator:
             forces_out[j] = row[0] * heave_N + row[1] * pitch_Nm + row[2] * roll_Nm
             p += 1
         return fallback
+
+
+# ------------------------------------------------------------------------------------------------
+# Saturation-aware allocation (COMFORT_RA only; the skyhook modes keep the plain allocation above)
+# ------------------------------------------------------------------------------------------------
+class SaturationAwareAllocator:
+    """Corner forces within per-corner bounds ``lo_i <= F_i <= hi_i`` (what each damper can do
+    this cycle), warp zero kept first.
+
+    1. The unconstrained solution ``F = A^-1 d`` (``ForceAllocator.allocate``, with its guards).
+    2. While some corner lies outside its bounds: clamp every such corner to the bound it
+       crossed, and re-allocate the residual demand ``r = d − A_K F_K`` over the free corners J:
+       minimise ``Σ_k w_k² (A_k,J F_J − r_k)²`` over the rigid-body rows k = heave, pitch, roll
+       (the allocator's row weights 1, 1/L_x, 1/L_y) subject to the split row exactly
+       (``A_split,J F_J = r_split``, i.e. warp zero at s = 0.5). The KKT system has |J| + 1
+       unknowns (at most 4 + 1) and is solved by the guarded Gauss-Jordan inverse.
+    3. With one free corner the split row alone fixes its force; if even that is out of bounds,
+       or the KKT system is singular, the clamped forces stand: warp zero is not feasible within
+       the bounds and the residual is what the dampers cannot do.
+
+    At most four passes (each clamps at least one more corner). ``saturated`` counts the corners
+    at a bound, ``warp_residual`` is the split row's value of the final forces (0 when feasible).
+    """
+
+    def __init__(self, allocator: ForceAllocator, design_arm_x, design_arm_y):
+        self.allocator = allocator
+        self.design_arm_x, self.design_arm_y = tuple(design_arm_x), tuple(design_arm_y)
+        self.row_weights_sq = tuple(w * w for w in allocator.row_weights[:3])
+        self._a = _zeros(4, 4)
+        self._kkt = [_zeros(n, n) for n in range(6)]
+        self._kkt_inv = [_zeros(n, n) for n in range(6)]
+        self._rhs = [0.0] * 5
+        self._fixed = [False, False, False, False]
+        self.saturated = 0
+        self.warp_residual = 0.0
+        self.fallback = False
+
+    def allocate(self, arm_x, arm_y, heave_N: float, pitch_Nm: float, roll_Nm: float,
+                 lo, hi, forces_out: list[float]) -> bool:
+        """Forces within ``[lo_i, hi_i]``; returns True when the plain allocation fell back to the
+        design arms (the re-allocation then also uses the design arms)."""
+        allocator = self.allocator
+        self.fallback = fallback = allocator.allocate(arm_x, arm_y, heave_N, pitch_Nm, roll_Nm, forces_out)
+        if fallback:
+            arm_x, arm_y = self.design_arm_x, self.design_arm_y
+        a = self._a
+        fill_allocation_matrix(arm_x, arm_y, allocator.split_front, a)
+        demand = (heave_N, pitch_Nm, roll_Nm, 0.0)
+        fixed = self._fixed
+        for j in range(4):
+            fixed[j] = False
+        for _ in range(4):
+            clamped_any = False
+            for j in range(4):
+                if fixed[j]:
+                    continue
+                f = forces_out[j]
+                if f < lo[j]:
+                    forces_out[j] = lo[j]
+                    fixed[j] = clamped_any = True
+                elif f > hi[j]:
+                    forces_out[j] = hi[j]
+                    fixed[j] = clamped_any = True
+            if not clamped_any:
+                break
+            if not self._reallocate(a, demand, forces_out):
+                break
+        else:
+            for j in range(4):   # the last pass's solution may still cross a bound
+                f = forces_out[j]
+                forces_out[j] = lo[j] if f < lo[j] else hi[j] if f > hi[j] else f
+        n_fixed = 0
+        for j in range(4):
+            f = forces_out[j]
+            if f <= lo[j] or f >= hi[j]:
+                n_fixed += 1
+        self.saturated = n_fixed
+        split = a[3]
+        self.warp_residual = (split[0] * forces_out[0] + split[1] * forces_out[1]
+                              + split[2] * forces_out[2] + split[3] * forces_out[3])
+        return fallback
+
+    def _reallocate(self, a, demand, forces: list[float]) -> bool:
+        """Least squares over the free corners with the split row as a constraint; False when
+        nothing is free or the system is singular (the clamped forces then stand)."""
+        fixed = self._fixed
+        free = [j for j in range(4) if not fixed[j]]
+        n = len(free)
+        if n == 0:
+            return False
+        residual = [demand[k] - (a[k][0] * forces[0] * fixed[0] + a[k][1] * forces[1] * fixed[1]
+                                 + a[k][2] * forces[2] * fixed[2] + a[k][3] * forces[3] * fixed[3])
+                    for k in range(4)]
+        split = a[3]
+        if n == 1:
+            j = free[0]
+            if split[j] == 0.0:
+                return False
+            forces[j] = residual[3] / split[j]
+            return True
+        size = n + 1
+        kkt, inv, rhs = self._kkt[size], self._kkt_inv[size], self._rhs
+        w2 = self.row_weights_sq
+        for p in range(n):
+            jp = free[p]
+            row = kkt[p]
+            for q in range(n):
+                jq = free[q]
+                row[q] = w2[0] * a[0][jp] * a[0][jq] + w2[1] * a[1][jp] * a[1][jq] + w2[2] * a[2][jp] * a[2][jq]
+            row[n] = split[jp]
+            kkt[n][p] = split[jp]
+            rhs[p] = w2[0] * a[0][jp] * residual[0] + w2[1] * a[1][jp] * residual[1] + w2[2] * a[2][jp] * residual[2]
+        kkt[n][n] = 0.0
+        rhs[n] = residual[3]
+        if not invert_in_place(kkt, inv, size):
+            return False
+        for p in range(n):
+            inv_p = inv[p]
+            s = 0.0
+            for q in range(size):
+                s += inv_p[q] * rhs[q]
+            forces[free[p]] = s
+        return True
+

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from firmware_py.config import Config
 from firmware_py.control import skyhook
+from firmware_py.control.comfort import ComfortLaw
 from firmware_py.control.allocation import ForceAllocator
 from firmware_py.control.filters import FirstOrderFilter
 from firmware_py.control.estimator import (NO_CORNER_LOST, SEVERAL_CORNERS_LOST, BodyStateEstimator,
@@ -53,6 +54,7 @@ from firmware_py.types import ControlMode, SupervisedInputs
 # Enum members as module constants: attribute access on an Enum class costs ~0.2 µs each.
 _SKYHOOK_RA = ControlMode.SKYHOOK_RA
 _SKYHOOK_CG = ControlMode.SKYHOOK_CG
+_COMFORT_RA = ControlMode.COMFORT_RA
 
 
 class ControlOutput:
@@ -92,6 +94,9 @@ class ControlOutput:
 
 
 class ControlLaw:
+    # COMFORT_RA: firmware_py/control/comfort.py (the runtime offers what a law lists here)
+    supported_modes = (ControlMode.SKYHOOK_CG, ControlMode.SKYHOOK_RA, ControlMode.COMFORT_RA)
+
     def __init__(self, config: Config, rc_map: RollCentreMap):
         ctl, veh, susp, dmp = config.controller, config.vehicle, config.suspension, config.damper
         self.config = config
@@ -154,6 +159,7 @@ class ControlLaw:
         self._previous_current = [self.fail_safe_current_A] * 4
         self._have_previous = False
         self._lost = NO_CORNER_LOST
+        self.comfort = ComfortLaw(config, self)
 
     @property
     def ready(self) -> bool:
@@ -170,12 +176,14 @@ class ControlLaw:
             f.reset()
         self._have_previous = False
         self._lost = NO_CORNER_LOST
+        self.comfort.reset()
 
     def observe(self, inputs: SupervisedInputs, applied_currents_A=None) -> None:
         """Update the estimators without producing a command (cycles in which the runtime sends
         something else). ``applied_currents_A`` is what the dampers were commanded instead
         (default: the fail-safe current); the slew limit continues from it."""
         self._estimate(inputs)
+        self.comfort.reset()
         for f in self._coefficient_lp:
             f.reset()   # the dampers ran on another command: the next active sample starts afresh
         previous = self._previous_current
@@ -211,6 +219,11 @@ class ControlLaw:
         out.mode = mode
         out.lost_corner = lost
         out.kinematics_ok = lk.in_range
+        if mode == _COMFORT_RA and lost != SEVERAL_CORNERS_LOST:
+            self.comfort.step(self, out)
+            self._apply_slew(out.currents_A)
+            return out
+        self.comfort.reset()
         if lost == SEVERAL_CORNERS_LOST or not (mode == _SKYHOOK_RA or mode == _SKYHOOK_CG):
             return self._fail_safe_output(out)
 
