@@ -7,6 +7,8 @@
     demo      the short comparison of the README (hil.compare.run_demo)
     vcan-vm   the qemu VM with a real Linux vcan stack (hil.vcan_vm)
     bench     timing benchmark of the controller cycle (hil.bench)
+    join      controllers joining a driving vehicle against one that ran all along, scored
+              against the plant's truth (hil.join)
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ BUSES = ("virtual", "udp_multicast", "socketcan")
 DELEGATED = {
     "vcan-vm": ("hil.vcan_vm", "start/stop/run inside the vcan qemu VM"),
     "bench": ("hil.bench", "benchmark the controller cycle"),
+    "join": ("hil.join", "join while driving: joined/restarted controllers vs the uninterrupted one"),
 }
 
 
@@ -67,8 +70,12 @@ def _run_parser(sub) -> None:
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@T[+DURATION]",
                    help="inject a fault (repeatable): between plant and controller on the virtual "
-                        "bus; kill-restart (the controller process) on udp_multicast/socketcan; "
-                        "an unknown KIND lists the known ones")
+                        "bus; kill-restart@T+D kills the controller at T and starts a new one at "
+                        "T+D (the process on udp_multicast/socketcan, the in-process controller "
+                        "on the virtual bus); an unknown KIND lists the known ones")
+    p.add_argument("--join-at", type=float, default=None, metavar="T",
+                   help="start the controller only at T s of simulation time, while the vehicle "
+                        "already drives (before it no controller runs)")
     p.add_argument("--config", default=None, help="TOML merged over the defaults")
     p.add_argument("--out", required=True, type=Path)
 
@@ -142,22 +149,40 @@ def main(argv: list[str] | None = None) -> int:
     if args.verb == "run":
         from hil.harness import run_closed_loop  # noqa: PLC0415
         tap, process_faults = None, []
+        if args.join_at is not None and not (args.join_at > 0.0 and args.join_at < float("inf")):
+            print(f"error: --join-at {args.join_at:g}: give a simulation time > 0 s", file=sys.stderr)
+            return 2
         if args.fault:
-            from hil.faults import FaultInjector, FaultSpecError, process_faults as for_processes  # noqa: PLC0415
+            from hil.faults import (FaultInjector, FaultSpecError, parse_fault,  # noqa: PLC0415
+                                    process_faults as for_processes)
             try:
                 if args.bus == "virtual":
-                    tap = FaultInjector(args.fault, seed=args.seed)
+                    specs = [parse_fault(text) for text in args.fault]
+                    process_faults = [f for f in specs if f.kind == "kill-restart"]
+                    frame_faults = [f for f in specs if f.kind != "kill-restart"]
+                    tap = FaultInjector(frame_faults, seed=args.seed) if frame_faults else None
                 else:
                     process_faults = for_processes(args.fault)
             except FaultSpecError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 2
+        if args.join_at is not None or process_faults:
+            from hil.harness import ACTIVE_CONTROLLERS, controller_lifetimes  # noqa: PLC0415
+            try:
+                if args.controller not in ACTIVE_CONTROLLERS:
+                    raise ValueError(f"--controller {args.controller} runs no controller to join or restart")
+                controller_lifetimes(args.join_at, [(f.start_s, f.end_s) for f in process_faults])
+            except ValueError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
         metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
                                   args.seed, bus=args.bus, channel=args.channel,
                                   realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
-                                  tap=tap, process_faults=process_faults, vehicle=args.vehicle)
+                                  tap=tap, process_faults=process_faults, vehicle=args.vehicle,
+                                  join_at_s=args.join_at)
         print(json.dumps(_headline(metrics), indent=1))
-        print(f"wrote {args.out}/metrics.json, can.log, report.png")
+        truth = ", truth.npz" if args.bus == "virtual" else ""
+        print(f"wrote {args.out}/metrics.json, can.log, report.png{truth}")
         return 0
     if args.verb == "compare":
         from hil.compare import run_comparison  # noqa: PLC0415

@@ -3,7 +3,8 @@
 ``run_closed_loop(config, controller, track, speed_kmh, duration_s, seed, bus=..., out_dir=...)``
 is the library function behind ``python -m hil run``; it returns the metrics dict and writes
 ``metrics.json``, ``can.log`` (candump format, every frame in both directions) and ``report.png``
-into ``out_dir``.
+into ``out_dir``, and on the virtual bus ``truth.npz``: the plant's physical truth at the control
+rate (``hil.truth``).
 
 Buses:
 
@@ -33,6 +34,12 @@ baseline is the best of a sweep of these (``hil.compare``). Virtual bus only.
 
 Fault injection: ``tap`` (see ``hil.tap``) filters every frame on its way to the receiver, in both
 directions, in the virtual harness.
+
+Joining a driving vehicle: ``join_at_s`` starts the controller at that simulation time (before
+it none runs; the damper drivers stay de-energised). ``kill-restart`` faults end the controller
+without a fail-safe frame and start a fresh one: a SIGKILLed process on the separate-process
+buses, a dropped in-process ControllerCore on the virtual bus (``hil.join`` scores both against
+the truth).
 """
 from __future__ import annotations
 
@@ -204,16 +211,17 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                     channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
                     out_dir: Path | str, tap: Tap | None = None, process_faults=(),
                     write_report: bool = True, vehicle: str = "nominal", start_at_rest: bool = True,
-                    join_at_s: float | None = None, restarts=()) -> dict:
+                    join_at_s: float | None = None) -> dict:
     """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
     faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
     processes (``hil.faults.process_faults``). ``config`` is the controller's; the plant is the
     vehicle as built, ``vehicle`` (a ``plant_sim.params`` preset or TOML file). The vehicle starts
     at rest before the track (``start_at_rest=False``: at speed on the track's start from t = 0,
     for studies of a vehicle already driving); ``duration_s`` is the time from when it reaches
-    the track. Virtual bus: ``join_at_s`` starts the controller while the vehicle already drives,
-    ``restarts`` ((killed, restarted) pairs) kill and restart it in-process (simulation times),
-    and the plant's truth is written to ``out_dir/truth.npz`` (``hil.truth``)."""
+    the track. ``join_at_s``: the controller starts only at that simulation time, while the
+    vehicle already drives. ``process_faults`` (``kill-restart``) on the virtual bus drop the
+    in-process controller at the onset (no fail-safe frame, as a crash) and start a fresh one at
+    the end. Virtual bus: the plant's truth is written to ``out_dir/truth.npz`` (``hil.truth``)."""
     from plant_sim.params import load_vehicle  # noqa: PLC0415
     from plant_sim.vehicle import drive_profile  # noqa: PLC0415
     check_controller(controller)
@@ -235,32 +243,34 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     if bus == "virtual":
         if realtime:
             raise ValueError("--realtime needs separate processes (--bus udp_multicast or socketcan)")
-        if process_faults:
-            raise ValueError("kill-restart needs separate processes (--bus udp_multicast or socketcan)")
         from hil.truth import TruthRecorder  # noqa: PLC0415
+        if process_faults and controller not in ACTIVE_CONTROLLERS:
+            raise ValueError(f"{process_faults[0].text or process_faults[0].kind}: a passive run has no controller")
+        restarts = [(f.start_s, f.end_s) for f in process_faults]
         truth = TruthRecorder(float(config.runtime.period_s))
         record, lockstep = _run_virtual(config, controller, track_obj, speed, duration, seed,
                                         channel, log_path, tap, vehicle_params, start_at_rest,
                                         lifetimes=controller_lifetimes(join_at_s, restarts), truth=truth)
         truth.save(out_dir / "truth.npz")
+        restart_events = _restart_events(process_faults, lockstep["controller_events"])
+        driver_timeouts = lockstep["driver_timeouts"]
         timing_kwargs = {"timing_basis": TIMING_BASIS_LOCKSTEP,
                          "cycle_lateness_s": lockstep["lateness_s"], "overruns": lockstep["overruns"]}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(lockstep["wallclock"], indent=1), "utf-8")
     else:
         from hil.processes import run_separate_processes  # noqa: PLC0415
-        if join_at_s is not None or restarts:
-            raise ValueError("--join-at and --restart-at run on the virtual bus (across processes: "
-                             "--fault kill-restart@T+D)")
         if tap is not None:
             raise ValueError("the fault-injection tap works on the virtual bus only")
         record, processes = run_separate_processes(config, controller, track, speed, duration, seed,
                                                    bus=bus, channel=channel, realtime=realtime,
                                                    log_path=log_path, out_dir=out_dir,
                                                    faults=process_faults, vehicle=str(vehicle),
-                                                   start_at_rest=start_at_rest)
+                                                   start_at_rest=start_at_rest, join_at_s=join_at_s)
         timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES if realtime else TIMING_BASIS_PROCESSES_LOCKSTEP}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(processes.pop("wallclock"), indent=1), "utf-8")
         lockstep = {"processes": processes}
+        restart_events = processes.get("kill_restart", [])
+        driver_timeouts = processes["plant"].get("driver_timeouts", [])
 
     origin = 0.0
     if bus != "virtual" and realtime:
@@ -279,19 +289,37 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
         result["faults"] = fault_report(tap.faults, tap.status, run_end_s=duration)
     if process_faults:
         from hil.faults import kill_restart_report  # noqa: PLC0415
-        processes = lockstep["processes"]
-        result["faults"] = kill_restart_report(
-            processes.get("kill_restart", []), trace.cmd_t, trace.status_t, trace.status_state,
-            processes["plant"].get("driver_timeouts", []), _plant_driver_hold_s())
+        result["faults"] = kill_restart_report(restart_events, trace.cmd_t, trace.status_t, trace.status_state,
+                                               driver_timeouts, _plant_driver_hold_s())
     if lockstep.get("tap") is not None:
         result["tap"] = lockstep["tap"]
     if lockstep.get("processes") is not None:
         result["processes"] = lockstep["processes"]
+    if join_at_s is not None:
+        result["join_at_s"] = float(join_at_s)
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=1, sort_keys=False) + "\n", "utf-8")
     if write_report:
         from hil.report import run_report  # noqa: PLC0415
         run_report(record, trace, result, out_dir / "report.png")
     return result
+
+
+def _restart_events(faults, controller_events) -> list[dict]:
+    """``hil.faults.kill_restart_report``'s events for kill-restarts carried out in-process:
+    the cycle times at which the controller was dropped and a new one started."""
+    kills = [t for what, t in controller_events if what == "killed"]
+    starts = [t for what, t in controller_events if what == "started"]
+    out = []
+    for fault in sorted(faults, key=lambda f: f.start_s):
+        event = {"fault": fault.text or fault.kind, "start_s": fault.start_s, "duration_s": fault.duration_s}
+        killed = next((t for t in kills if t >= fault.start_s - 1e-9), None)
+        if killed is not None:
+            event["killed_at_s"] = round(killed, 6)
+            restarted = next((t for t in starts if t >= fault.end_s - 1e-9), None)
+            if restarted is not None:
+                event["restarted_at_s"] = round(restarted, 6)
+        out.append(event)
+    return out
 
 
 def controller_lifetimes(join_at_s: float | None = None, restarts=()) -> list[tuple[float, float]]:
@@ -304,8 +332,8 @@ def controller_lifetimes(join_at_s: float | None = None, restarts=()) -> list[tu
     out = []
     for killed, restarted in sorted((float(k), float(r)) for k, r in restarts):
         if not (start < killed <= restarted):
-            raise ValueError(f"restart {killed:g}+{restarted - killed:g} s must lie after the controller's "
-                             f"start at {start:g} s, its restart not before its kill")
+            raise ValueError(f"a kill at {killed:g} s with its restart at {restarted:g} s must come after the "
+                             f"controller's start at {start:g} s (--join-at, or the previous restart)")
         out.append((start, killed))
         start = restarted
     out.append((start, math.inf))
@@ -332,6 +360,7 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
     core = trigger = None
     pending_lifetimes = list(lifetimes) if active else []
     alive_until = -math.inf
+    controller_events: list[tuple[str, float]] = []
     counter = TapCounter(tap) if tap is not None else None
 
     channel = channel or f"hil-{os.getpid()}-{next(_channel_ids)}"
@@ -390,10 +419,12 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
             # sensor_frames advances the plant to this cycle's sampling instant itself
             if trigger is not None and t_cycle >= alive_until - 1e-9:
                 core = trigger = None     # killed: no fail-safe frame, the drivers time out
+                controller_events.append(("killed", t_cycle))
             if trigger is None and pending_lifetimes and t_cycle >= pending_lifetimes[0][0] - 1e-9:
                 alive_until = pending_lifetimes.pop(0)[1]
                 core = ControllerCore(config, mode=mode)
                 trigger = FrameTrigger(core, period)
+                controller_events.append(("started", t_cycle))
             for msg in plant.sensor_frames(t_cycle):
                 msg.channel = LOG_CHANNEL
                 plant_bus.send(msg)
@@ -426,7 +457,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
                      "compute_ms_max": float(arr.max())})
     return record_from_plant(plant, config), {
         "lateness_s": lateness, "overruns": 0, "wallclock": wall,
-        "tap": counter.summary() if counter else None}
+        "tap": counter.summary() if counter else None, "controller_events": controller_events,
+        "driver_timeouts": list(plant.stats["driver_timeouts"])}
 
 
 def record_from_plant(plant, config) -> RunRecord:

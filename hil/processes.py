@@ -242,9 +242,11 @@ class _KillRestart(threading.Thread):
 
     POLL_S = 0.002
 
-    def __init__(self, faults, listener: _Listener, controllers: _Controllers):
+    def __init__(self, faults, listener: _Listener, controllers: _Controllers, join_at_s: float | None = None):
         super().__init__(name="kill-restart", daemon=True)
         self.faults, self.listener, self.controllers = list(faults), listener, controllers
+        self.join_at_s = join_at_s
+        self.join_event: dict | None = None
         self.events: list[dict] = []
         self.error: str | None = None
         self._stop_event = threading.Event()
@@ -259,6 +261,13 @@ class _KillRestart(threading.Thread):
 
     def run(self) -> None:
         try:
+            if self.join_at_s is not None:
+                # The first controller joins a vehicle already driving (none ran before).
+                started = self._wait_sim(self.join_at_s)
+                if started is None:
+                    return
+                self.join_event = {"join_at_s": self.join_at_s, "started_at_s": round(started, 6)}
+                self.join_event["ready_wall_s"] = round(self.controllers.start(), 3)
             for fault in sorted(self.faults, key=lambda f: f.start_s):
                 event = {"fault": fault.text or fault.kind, "start_s": fault.start_s,
                          "duration_s": fault.duration_s}
@@ -286,10 +295,13 @@ class _KillRestart(threading.Thread):
 def run_separate_processes(config, controller: str, track: str, speed_kmh: float, duration_s: float,
                            seed: int, *, bus: str, channel: str | None, realtime: bool,
                            log_path: Path, out_dir: Path, faults=(), vehicle: str = "nominal",
-                           start_at_rest: bool = True) -> tuple[RunRecord, dict]:
+                           start_at_rest: bool = True, join_at_s: float | None = None) -> tuple[RunRecord, dict]:
     """One run; returns the plant's record and what the processes reported (``info``; its
     ``wallclock`` part holds the figures that differ from run to run). ``faults``: FaultSpecs of
-    the kinds that act on processes (``kill-restart``); their events are ``info["kill_restart"]``."""
+    the kinds that act on processes (``kill-restart``); their events are ``info["kill_restart"]``.
+    ``join_at_s``: the controller process is started only once the plant's simulation time has
+    reached it (``info["join"]``: when it was started; its READY takes some wall time, during
+    which the plant paces on without it)."""
     channel = channel or DEFAULT_CHANNELS[bus]
     npz_path = out_dir / "plant.npz"
     config_args = ["--config", config.source] if config.source != "<defaults>" else []
@@ -297,6 +309,10 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     faults = list(faults)
     if faults and not active:
         raise ValueError(f"{faults[0].text or faults[0].kind}: a passive run has no controller process")
+    if join_at_s is not None and not active:
+        raise ValueError("--join-at: a passive run has no controller to start")
+    if join_at_s is not None and any(f.start_s <= join_at_s for f in faults):
+        raise ValueError("a kill-restart must come after the controller's join time")
     plant_cmd = [sys.executable, "-m", "plant_sim", "run", "--interface", bus, "--channel", channel,
                  "--track", track, "--speed-kmh", repr(speed_kmh), "--duration", repr(duration_s),
                  "--seed", str(seed), "--damper", PLANT_DAMPER[controller],
@@ -317,18 +333,19 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     info: dict = {"bus": bus, "channel": channel, "pacing": "realtime" if realtime else "lockstep"}
     wall: dict = {"note": "wall-clock figures of this run (not reproducible; kept out of metrics.json)"}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    plant_timeout = READY_TIMEOUT_S * (1 + len(faults)) + (duration_s * 50.0 if not realtime else duration_s + 10.0)
+    plant_timeout = READY_TIMEOUT_S * (1 + len(faults) + (join_at_s is not None)) + (duration_s * 50.0 if not realtime else duration_s + 10.0)
     try:
         with open(out_dir / "processes.log", "w", encoding="utf-8") as plog:
             if active:
                 controllers = _Controllers(ctrl_cmd, out_dir, plog, env)
-                wall["controller_ready_s"] = round(controllers.start(), 3)
-                if realtime and not listener.first_status.wait(READY_TIMEOUT_S):
-                    raise RuntimeError("no SUSP_STATUS from the controller on the bus")
+                if join_at_s is None:
+                    wall["controller_ready_s"] = round(controllers.start(), 3)
+                    if realtime and not listener.first_status.wait(READY_TIMEOUT_S):
+                        raise RuntimeError("no SUSP_STATUS from the controller on the bus")
             plog.write("$ " + " ".join(plant_cmd) + "\n")
             plog.flush()
-            if faults:
-                kill_restart = _KillRestart(faults, listener, controllers)
+            if faults or join_at_s is not None:
+                kill_restart = _KillRestart(faults, listener, controllers, join_at_s)
                 kill_restart.start()
             plant = subprocess.run(plant_cmd, stdout=plog, stderr=subprocess.STDOUT, env=env,
                                    timeout=plant_timeout, check=False)
@@ -348,7 +365,12 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     if kill_restart is not None:
         if kill_restart.error:
             raise RuntimeError(f"kill-restart failed: {kill_restart.error}")
-        info["kill_restart"] = kill_restart.events
+        if faults:
+            info["kill_restart"] = kill_restart.events
+        if join_at_s is not None:
+            if kill_restart.join_event is None:
+                raise RuntimeError(f"the run ended before the controller's join at {join_at_s:g} s")
+            info["join"] = kill_restart.join_event
     info["frames_logged"] = listener.count
     if set_clock is not None:
         info["lockstep_sets"] = {"complete": set_clock.sets_complete, "incomplete": set_clock.sets_incomplete,

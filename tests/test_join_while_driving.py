@@ -8,6 +8,8 @@ uninterrupted; heave-velocity errors 1.3, 2.2, 3.2 m/s RMS against 0.04-0.06.
 """
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -121,3 +123,62 @@ def test_hil_join_cli_writes_its_figures(tmp_path, capsys):
     capsys.readouterr()
     assert join.main(["--join", "0"]) == 2
     assert "join times must be > 0 s" in capsys.readouterr().err
+
+
+def test_hil_run_joins_and_kill_restarts_in_process(tmp_path, capsys):
+    from hil.__main__ import main
+    out = tmp_path / "run"
+    assert main(["run", "--controller", "sky-ra", "--track", "iso-rough", "--duration", "1", "--join-at", "1",
+                 "--fault", "kill-restart@2+0.3", "--out", str(out)]) == 0
+    assert "truth.npz" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text("utf-8"))
+    assert metrics["join_at_s"] == 1.0
+    (fault,) = metrics["faults"]
+    assert fault["killed_at_s"] == pytest.approx(2.0) and fault["restarted_at_s"] == pytest.approx(2.3)
+    assert fault["restart_first_state"] == "INIT"
+    assert fault["recovered_s"] >= HEAVE_WARM_UP_S        # the new instance warms up in INIT
+    assert fault["status_frames_during_outage"] == 0      # nothing spoke for the dead controller
+    truth = load_truth(out / "truth.npz")
+    before = truth["t"] < 1.0
+    assert np.all(truth["current_commanded"][before] == 0.0)   # no controller yet: de-energised
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--join-at", "0"], "--join-at 0: give a simulation time > 0 s"),
+    (["--join-at", "3", "--fault", "kill-restart@2+0.3"], "must come after the controller's start at 3 s"),
+    (["--controller", "passive", "--join-at", "1"], "runs no controller to join or restart"),
+])
+def test_hil_run_refuses_a_join_it_cannot_do(tmp_path, capsys, argv, message):
+    from hil.__main__ import main
+    args = ["run", "--controller", "sky-ra", "--track", "iso-rough", "--duration", "1", "--out", str(tmp_path)]
+    args += argv
+    if "--controller" in argv:
+        i = args.index("--controller")
+        del args[i:i + 2]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_a_controller_process_joins_a_driving_vehicle(config, tmp_path):
+    from bus_support import multicast_usable, private_multicast_group
+    group = private_multicast_group(77)
+    reason = multicast_usable(group)
+    if reason:
+        pytest.skip(reason)
+    import can
+    from firmware_py.codec import SUSP_STATUS, FrameDecoder
+    # the plant paces on at about real time while the new process starts (about 1 s to READY)
+    metrics = run_closed_loop(config, "sky-ra", "iso-rough", duration_s=4.0, seed=1, bus="udp_multicast",
+                              channel=group, out_dir=tmp_path, write_report=False, start_at_rest=False,
+                              join_at_s=1.0)
+    processes = metrics["processes"]
+    assert processes["controller_starts"] == 1
+    assert processes["join"]["started_at_s"] >= 1.0
+    decoder = FrameDecoder()
+    states = [(m.timestamp, decoder.decode(SUSP_STATUS, bytes(m.data))["State"])
+              for m in can.LogReader(str(tmp_path / "can.log")) if m.arbitration_id == SUSP_STATUS]
+    assert states and states[0][0] >= processes["join"]["started_at_s"]   # nobody spoke before the join
+    assert states[0][1] == int(ControllerState.INIT)
+    active = [t for t, s in states if s == int(ControllerState.ACTIVE)]
+    assert active and active[0] - states[0][0] >= HEAVE_WARM_UP_S - 0.01
