@@ -27,8 +27,9 @@ How frames are modified:
   ``firmware_py.runner.Runner.send`` does);
 - ``kill-restart`` (the controller process killed with SIGKILL at T and a new one started at
   T + DURATION) acts on processes, not frames: ``hil.processes`` carries it out on separate-process
-  buses (``--bus udp_multicast`` or ``socketcan``) and ``kill_restart_report`` evaluates it; the
-  in-process virtual harness has no controller process, so the injector refuses it there.
+  buses (``--bus udp_multicast`` or ``socketcan``), the virtual harness (``hil.harness``) drops its
+  in-process controller and starts a fresh one, and ``kill_restart_report`` evaluates it; the
+  frame injector refuses it.
 
 Expected reactions (``KINDS[kind].expect``) follow CAN_MATRIX.md and the runtime's documented
 state machine: a lost or invalid essential input -> SAFE, one strut corner implausible ->
@@ -138,9 +139,9 @@ def _kinds() -> dict[str, FaultKind]:
         "FaultBusError", note="needs the harness to wrap its controller bus (controller_bus)")
     add("kill-restart", "controller process killed (SIGKILL) and restarted", safe, None,
         virtual_only=False,
-        note="separate-process buses only (--bus udp_multicast or socketcan); nothing is left to "
-             "send a flag: the damper drivers detect the silence (hold for damper.command_hold_s, "
-             "then de-energise) and the new process starts in INIT")
+        note="a process SIGKILLed across processes, the in-process controller dropped on the "
+             "virtual bus; nothing is left to send a flag: the damper drivers detect the silence "
+             "(hold for damper.command_hold_s, then de-energise) and the new instance starts in INIT")
     return out
 
 
@@ -269,8 +270,8 @@ class FaultInjector:
         for f in self.faults:
             if not f.info.virtual_only:
                 raise FaultSpecError(
-                    f"fault {(f.text or f.kind)!r}: {f.info.expect.note} (the in-process virtual "
-                    "harness has no controller process to kill)")
+                    f"fault {(f.text or f.kind)!r} acts on the controller, not on frames: pass it to "
+                    "hil.harness.run_closed_loop as process_faults")
         self.db = db or load_database()
         self._messages = {m.frame_id: m for m in self.db.messages}
         self._received = received_frame_ids(self.db)

@@ -100,7 +100,7 @@ def test_parse_fault_errors_name_spec_and_kinds(spec, fragment):
 
 
 def test_kill_restart_is_refused_with_a_reason():
-    with pytest.raises(FaultSpecError, match="separate-process"):
+    with pytest.raises(FaultSpecError, match="acts on the controller, not on frames"):
         FaultInjector(["kill-restart@1.0+0.2"])
 
 

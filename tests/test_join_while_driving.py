@@ -181,4 +181,5 @@ def test_a_controller_process_joins_a_driving_vehicle(config, tmp_path):
     assert states and states[0][0] >= processes["join"]["started_at_s"]   # nobody spoke before the join
     assert states[0][1] == int(ControllerState.INIT)
     active = [t for t, s in states if s == int(ControllerState.ACTIVE)]
-    assert active and active[0] - states[0][0] >= HEAVE_WARM_UP_S - 0.01
+    # INIT for the warm-up (to a cycle: the first status on the log may be its second cycle)
+    assert active and active[0] - states[0][0] >= HEAVE_WARM_UP_S - 0.015

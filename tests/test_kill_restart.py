@@ -159,12 +159,14 @@ def test_only_kill_restart_runs_across_processes():
         process_faults(["loss-strut@1"])
 
 
-def test_cli_refuses_kill_restart_on_the_virtual_bus(tmp_path, capsys):
+def test_cli_kill_restart_on_the_virtual_bus_restarts_the_in_process_controller(tmp_path):
     from hil.__main__ import main
     code = main(["run", "--controller", "sky-ra", "--track", "iso-smooth", "--duration", "1",
                  "--fault", "kill-restart@0.5+0.2", "--out", str(tmp_path)])
-    assert code == 2
-    assert "no controller process" in capsys.readouterr().err
+    assert code == 0
+    (fault,) = json.loads((tmp_path / "metrics.json").read_text("utf-8"))["faults"]
+    assert fault["killed_at_s"] == pytest.approx(0.5) and fault["restarted_at_s"] == pytest.approx(0.7)
+    assert fault["restart_first_state"] == "INIT"
 
 
 def test_cli_refuses_frame_faults_across_processes(tmp_path, capsys):
