@@ -152,6 +152,13 @@ class RuntimeConfig:
     cpu_affinity: tuple[int, ...] = spec(0, 1023, doc="empty = no pinning")
     gc_freeze: bool = spec()
     lateness_window_s: float = spec(0.1, 60.0)
+    sensor_tolerance_ms: float = spec(0.0, 500.0, doc="--trigger sensor: a cycle whose sensor set is "
+                                      "incomplete starts this long after the set's expected arrival")
+
+    def validate(self) -> None:
+        if not self.sensor_tolerance_ms * 1e-3 < self.period_s / 2:
+            raise ConfigError("runtime.sensor_tolerance_ms", self.sensor_tolerance_ms,
+                              f"must be below half the period ({self.period_s * 500:g} ms)")
 
 
 @dataclass(frozen=True)

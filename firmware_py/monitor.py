@@ -319,6 +319,12 @@ def _process_panel(state: MonitorState, now_unix: float) -> Panel:
             table.add_row(entry.get("name", "log"), Text(text, style="bold white on red" if failing else "green"))
         if not status.get("logs"):
             table.add_row("frame log", Text("none (run without --log)", style="yellow"))
+        trigger = status.get("trigger")
+        if trigger:
+            table.add_row("sensor sync", Text(
+                f"{'locked' if trigger.get('locked') else 'NOT LOCKED'}, phase error "
+                f"{trigger.get('phase_error_ms', 0.0):+.3f} ms, {trigger.get('fallbacks', 0)} fallback cycles",
+                style="green" if trigger.get("locked") else "yellow"))
         if status.get("startup_report_error"):
             table.add_row("start-up report", Text(f"not written: {status['startup_report_error']}",
                                                   style="bold red"))

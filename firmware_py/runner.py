@@ -1,12 +1,18 @@
 """``python -m firmware_py run``: the controller on a CAN bus at 100 Hz.
 
     python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
-        [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|frame|lockstep] [--duration S]
+        [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|sensor|frame|lockstep] [--duration S]
         [--log FILE] [--log-rotate-bytes N] [--listen-only] [--scenario demo] [--lock-memory]
         [--status-file PATH]
 
 - ``--trigger clock`` (default): real-time rate keeper; frames are stamped with the monotonic
   clock when the receive thread gets them, cycles run on absolute deadlines.
+- ``--trigger sensor``: sensor-synchronous; frames are stamped as for ``clock``, and a cycle
+  starts as soon as STRUT_POS, IMU_ACCEL and IMU_RATE of one sampling instant are in
+  (``firmware_py.sensor_trigger``). The fallback deadline tracks the sensor schedule (drift and
+  phase): a missing or late frame starts the cycle ``runtime.sensor_tolerance_ms`` after the
+  set's expected arrival, on what it has; a silent bus runs cycles on the tracked period. The
+  queue wait is bounded by that deadline. The summary shows lock, phase error and fallbacks.
 - ``--trigger frame``: cycles follow the frames' own (bus) timestamps, as in a lockstep
   simulation; while the bus is silent the grid is advanced to the wall clock minus one period,
   so timeouts are still detected.
@@ -70,6 +76,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import logging.handlers
 import math
@@ -94,6 +101,7 @@ from firmware_py.runtime import ControllerCore
 from firmware_py.scheduler import (ClockTrigger, FrameTrigger, apply_realtime,
                                    leave_stop_signals_to_main_thread, lock_memory, receive_priority,
                                    set_thread_scheduling)
+from firmware_py.sensor_trigger import CycleStart, SensorTrigger
 from firmware_py.types import ControllerState, ControlMode
 
 log = logging.getLogger("firmware_py.runner")
@@ -114,6 +122,8 @@ BUS_STATE_POLL_S = 0.2
 # What a stop request puts into the receive queue, in place of (stamp, message): it ends the
 # loop's queue wait at once (see StopRequest).
 STOP = object()
+# Triggers whose frames are stamped with the monotonic clock at reception.
+MONOTONIC_TRIGGERS = ("clock", "sensor")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -321,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel")
     p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra", "comfort-ra"),
                    help="mode until a SUSP_MODE_REQ arrives (default: controller.default_mode)")
-    p.add_argument("--trigger", choices=("clock", "frame", "lockstep"), default="clock")
+    p.add_argument("--trigger", choices=("clock", "sensor", "frame", "lockstep"), default="clock")
     p.add_argument("--duration", type=float, help="stop after S seconds (default: run until a signal)")
     p.add_argument("--log", help="frame log; format by extension (.log candump, .asc, .blf)")
     p.add_argument("--listen-only", action="store_true", help="shadow mode: compute, never send")
@@ -379,6 +389,8 @@ class Runner:
         self.memory_lock_warning: str | None = None
         self.startup: dict | None = None
         self.sidecar_error: str | None = None
+        self.sensor_lateness_max_s = 0.0
+        self._last_cycle_t = -math.inf
 
     # -- the session's parts, as the loops and the tests see them ------------------------------
     @property
@@ -480,7 +492,7 @@ class Runner:
     def _now_core(self) -> float:
         if self.args.trigger == "lockstep":
             return self.trigger.now_s if self.trigger is not None else 0.0
-        return time.monotonic() if self.args.trigger == "clock" else time.time()
+        return time.monotonic() if self.args.trigger in MONOTONIC_TRIGGERS else time.time()
 
     # -- housekeeping between cycles -----------------------------------------------------------
     def poll_bus_state(self, now_mono: float) -> None:
@@ -531,7 +543,7 @@ class Runner:
             self.core.report_bus_error(self._now_core(), f"receive failed: {msg}")
             self.session.note_error(msg)
             return []
-        if self.args.trigger == "clock":
+        if self.args.trigger in MONOTONIC_TRIGGERS:
             self.core.on_frame(msg.arbitration_id, bytes(msg.data), stamp,
                                is_extended=msg.is_extended_id, is_error_frame=msg.is_error_frame,
                                is_remote=msg.is_remote_frame)
@@ -546,7 +558,8 @@ class Runner:
         mode = ControlMode.from_cli(args.mode) if args.mode else None
         self.core = ControllerCore(config, mode)
         self.spec = spec = resolve_bus_spec(config, args.interface, args.channel)
-        stamp = (lambda msg: time.monotonic()) if args.trigger == "clock" else (lambda msg: msg.timestamp)
+        stamp = ((lambda msg: time.monotonic()) if args.trigger in MONOTONIC_TRIGGERS
+                 else (lambda msg: msg.timestamp))
         # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
         self.receiver = receiver = ReceiveQueue(stamp, backoff_max_s=min(
             RECEIVE_BACKOFF_MAX_S, config.supervision.recovery_debounce_s / 2))
@@ -585,6 +598,8 @@ class Runner:
                 t_start_wall = time.time()
                 if args.trigger == "clock":
                     self._run_clock(receiver, t_start_wall)
+                elif args.trigger == "sensor":
+                    self._run_sensor(receiver)
                 elif args.trigger == "lockstep":
                     self._run_lockstep(receiver)
                 else:
@@ -634,7 +649,9 @@ class Runner:
                 "crash": repr(self.crash) if self.crash is not None else None,
                 "logs": [{"name": x.name, "written": x.written, "write_failures": x.write_failures,
                           "dropped": x.dropped, "last_error": x.last_error} for x in self.session.logs],
-                "startup_report_error": self.sidecar_error}
+                "startup_report_error": self.sidecar_error,
+                "trigger": (self.trigger.status() if isinstance(self.trigger, SensorTrigger)
+                            else None)}
 
     def _report_startup(self) -> None:
         """The start-up report after apply_realtime(): it shows the scheduling obtained. A
@@ -701,6 +718,76 @@ class Runner:
                     break
         finally:
             trigger.stop()
+
+    def _run_sensor(self, receiver: ReceiveQueue) -> None:
+        """Cycles on the sensor set (``SensorTrigger``); the queue wait ends at its deadline.
+
+        Frames are taken from the queue before the deadline is judged, so a frame stamped
+        before it still completes its set; one stamped after it first runs the fallback."""
+        config = self.config
+        period = config.runtime.period_s
+        self.trigger = trigger = SensorTrigger(period, config.runtime.sensor_tolerance_ms * 1e-3)
+        q = receiver.queue
+        stop = self.stop
+        core = self.core
+        gc_control = config.runtime.gc_freeze
+        gc_was_enabled = gc.isenabled()
+        if gc_control:      # as ClockTrigger: collections only in idle time
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        t0 = time.monotonic()
+        trigger.start(t0)
+        self.t_origin = t0
+        end = None if self.args.duration is None else t0 + self.args.duration
+        try:
+            while not stop.requested:
+                try:
+                    stamp, msg = q.get(timeout=max(trigger.deadline - time.monotonic(), 0.0))
+                except queue.Empty:
+                    start = trigger.poll(time.monotonic())
+                else:
+                    if msg is STOP:
+                        break
+                    if stamp is None:
+                        self.handle_received(stamp, msg)
+                        continue
+                    due = trigger.poll(stamp)
+                    if due is not None and not self._sensor_cycle(due):
+                        break
+                    core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, msg.is_extended_id,
+                                  msg.is_error_frame, msg.is_remote_frame)
+                    start = trigger.on_frame(msg.arbitration_id, stamp)
+                if start is not None and not self._sensor_cycle(start):
+                    break
+                if gc_control and trigger.deadline - time.monotonic() > period / 2:
+                    gc.collect(0)
+                if end is not None and time.monotonic() >= end:
+                    break
+        finally:
+            if gc_control:
+                gc.unfreeze()
+                if gc_was_enabled:
+                    gc.enable()
+
+    def _sensor_cycle(self, start: CycleStart) -> bool:
+        """Runs and sends one cycle the sensor trigger decided; False when a stop came meanwhile."""
+        now = time.monotonic()
+        lateness = max(0.0, now - start.t_s)
+        overrun = lateness >= self.config.runtime.period_s or start.skipped > 0
+        # never backwards, whatever the schedule tracker re-seeded
+        t_cycle = self._last_cycle_t = max(start.t_s, self._last_cycle_t)
+        self.sensor_lateness_max_s = max(self.sensor_lateness_max_s, lateness)
+        frames = self.core.cycle(t_cycle, lateness_s=lateness, overrun=overrun,
+                                 missed_cycles=max(start.skipped, 1) if overrun else None)
+        self.watchdog.cycle_completed(overrun=overrun)
+        self.watchdog.poll()
+        if self.stop.requested:
+            return False
+        self.send(frames, time.time())
+        self.poll_bus_state(time.monotonic())
+        self.maybe_reopen_bus(time.monotonic())
+        return True
 
     def _run_frame(self, receiver: ReceiveQueue, t_start_wall: float) -> None:
         period = self.config.runtime.period_s
@@ -797,7 +884,9 @@ class Runner:
                      f"E2E {e2e or 0}, plausibility {dict(stats.plausibility) or 0}, "
                      f"bus errors {dict(stats.bus_errors) or 0}, overruns {stats.overruns}, "
                      f"invalid ModeReq {stats.mode_req_invalid}, error frames {stats.error_frames}")
-        lines.append(f"timing:     worst start lateness {getattr(self.trigger, 'lateness_max_s', 0.0) * 1e3:.2f} ms")
+        lateness_max_s = (self.sensor_lateness_max_s if isinstance(self.trigger, SensorTrigger)
+                          else getattr(self.trigger, 'lateness_max_s', 0.0))
+        lines.append(f"timing:     worst start lateness {lateness_max_s * 1e3:.2f} ms")
         if hasattr(self.trigger, "describe"):
             lines.append(f"trigger:    {self.trigger.describe()}")
         if drops is not None:

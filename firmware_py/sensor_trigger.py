@@ -21,8 +21,10 @@ sees every cycle and judges the missing frames.
 
 Lock: ``lock_sets`` consecutive slots whose first arrival is within ``lock_threshold_s`` of the
 prediction. Lost after ``unlock_missing`` consecutive slots without any frame (an outage) or
-``unlock_outliers`` consecutive slots beyond the threshold (a phase step); while unlocked, a
-slot beyond the threshold re-seeds the phase to its arrival (capture), keeping the period.
+``unlock_outliers`` consecutive slots beyond the threshold (a phase step), which also re-seed
+the phase to the last arrival (capture), keeping the period. While locked, a single outlier moves
+the phase no more than an arrival at the threshold would; while not locked, the phase follows
+with the faster acquisition gain. Only arrivals within the threshold move the period.
 """
 from __future__ import annotations
 
@@ -39,6 +41,9 @@ SENSOR_SET = (STRUT_POS, IMU_ACCEL, IMU_RATE)
 # averages over ~2 s; a drift is followed with zero steady-state phase error all the same.
 PHASE_GAIN = 0.05
 PERIOD_GAIN = 3.0e-4
+# While not locked the phase follows faster (acquisition), re-seeded only by consecutive
+# outliers: a single late frame on a noisy bus must not throw the schedule about.
+ACQUIRE_GAIN = 0.3
 # The tracked period never leaves nominal +- this (a clock 1 % off is a broken sensor ECU).
 PERIOD_LIMIT = 0.01
 SPREAD_GAIN = 0.1
@@ -221,21 +226,21 @@ class SensorTrigger:
         if abs(error) > self.lock_threshold_s:
             self._good_run = 0
             self._outlier_run += 1
-            if not self.locked:
-                self._phase += error            # capture: re-seed the phase, keep the period
-                return
             if self._outlier_run >= self.unlock_outliers:
-                self._unlock()
-                self._phase += error
-                return
-            # a single outlier moves the schedule no more than a frame within the threshold would
-            error = math.copysign(self.lock_threshold_s, error)
-        else:
-            self._outlier_run = 0
-            self._good_run += 1
-            if self.locked:
-                self.phase_error_max_s = max(self.phase_error_max_s, abs(error))
-        self._phase += PHASE_GAIN * error
+                if self.locked:
+                    self._unlock()
+                self._outlier_run = 0
+                self._phase += error            # capture: re-seed the phase, keep the period
+            elif self.locked:
+                self._phase += PHASE_GAIN * math.copysign(self.lock_threshold_s, error)
+            else:
+                self._phase += ACQUIRE_GAIN * error
+            return
+        self._outlier_run = 0
+        self._good_run += 1
+        if self.locked:
+            self.phase_error_max_s = max(self.phase_error_max_s, abs(error))
+        self._phase += (PHASE_GAIN if self.locked else ACQUIRE_GAIN) * error
         limit = PERIOD_LIMIT * self.nominal_period_s
         self.period_s = min(max(self.period_s + PERIOD_GAIN * error, self.nominal_period_s - limit),
                             self.nominal_period_s + limit)

@@ -130,7 +130,7 @@ def _is_fail_safe(frames) -> bool:
     ) and ControllerState(int(status[-1]["State"])) == ControllerState.SAFE
 
 
-@pytest.mark.parametrize("trigger", ["clock", "frame", "lockstep"])
+@pytest.mark.parametrize("trigger", ["clock", "sensor", "frame", "lockstep"])
 def test_a_signal_with_a_slow_handler_ends_every_loop_on_a_silent_bus(trigger, monkeypatch,
                                                                        restore_signals):
     channel = f"life-{uuid.uuid4().hex[:8]}"
@@ -271,7 +271,8 @@ def run_and_stop(group: str, trigger: str, *, signum: int | None, extra=(), tmp_
 
 @pytest.mark.parametrize("trigger,signum", [("clock", signal.SIGTERM), ("frame", signal.SIGTERM),
                                             ("lockstep", signal.SIGTERM), ("clock", signal.SIGINT),
-                                            ("lockstep", signal.SIGINT)])
+                                            ("lockstep", signal.SIGINT), ("sensor", signal.SIGTERM),
+                                            ("sensor", signal.SIGINT)])
 def test_a_real_signal_stops_a_real_process_on_a_silent_bus(group, trigger, signum):
     process, out, err, heard, sent_at = run_and_stop(group, trigger, signum=signum)
     assert process.returncode == 0, err
@@ -282,7 +283,7 @@ def test_a_real_signal_stops_a_real_process_on_a_silent_bus(group, trigger, sign
     assert f"fail-safe command sent ({name})" in err
 
 
-@pytest.mark.parametrize("trigger", ["clock", "frame"])
+@pytest.mark.parametrize("trigger", ["clock", "sensor", "frame"])
 def test_duration_ends_a_real_process_on_a_silent_bus(group, trigger):
     process, out, err, heard, _ = run_and_stop(group, trigger, signum=None,
                                                extra=("--duration", "3"))
@@ -358,6 +359,7 @@ def _fail_after(n_calls, exc_type):
     return cycle
 
 
+@pytest.mark.parametrize("trigger", ["clock", "sensor"])
 @pytest.mark.parametrize("how, expected_code", [
     ("duration", runner.EXIT_OK),
     ("cycle raises", runner.EXIT_CRASH),
@@ -365,7 +367,7 @@ def _fail_after(n_calls, exc_type):
     ("KeyboardInterrupt", runner.EXIT_INTERRUPTED),
 ])
 def test_every_way_out_sends_the_fail_safe_command_once_and_flushes_the_log(
-        how, expected_code, tmp_path, monkeypatch, restore_signals):
+        how, expected_code, trigger, tmp_path, monkeypatch, restore_signals):
     if how == "cycle raises":
         monkeypatch.setattr(runner.ControllerCore, "cycle", _fail_after(20, RuntimeError))
     elif how == "KeyboardInterrupt":
@@ -380,7 +382,8 @@ def test_every_way_out_sends_the_fail_safe_command_once_and_flushes_the_log(
                 raise ValueError("injected")
             return plain(self, *args, **kwargs)
         monkeypatch.setattr(runner.ControllerCore, "on_frame", on_frame)
-    r, code, heard, records = _demo_run(tmp_path, duration=2.0 if how != "duration" else 0.6)
+    r, code, heard, records = _demo_run(tmp_path, duration=2.0 if how != "duration" else 0.6,
+                                        trigger=trigger)
     assert code == expected_code
     assert r.fail_safe_sends == 1 and len(_fail_safe_records(records)) == 1
     assert _is_fail_safe(_decoded(heard))
@@ -759,3 +762,24 @@ def test_the_summary_says_when_the_transition_history_was_cut():
     text = r.summary(1.0, None, None)
     assert "(10 transitions in all; the last 3:)" in text
     assert "step 9" in text and "step 6" not in text
+
+
+def test_the_sensor_trigger_runs_on_the_demo_sensors_and_reports_it(tmp_path, restore_signals):
+    status_path = tmp_path / "status.json"
+    r, code, heard, _ = _demo_run(tmp_path, duration=1.5, trigger="sensor",
+                                  extra=("--status-file", str(status_path)))
+    assert code == runner.EXIT_OK and _is_fail_safe(_decoded(heard))
+    trigger = r.trigger
+    # the demo's 150 ms dropout at 0.6 s runs fallback cycles on the tracked schedule; around
+    # it, cycles start on the complete sensor set (how often depends on this machine's jitter)
+    assert trigger.fallbacks >= 0.1 / CONFIG.runtime.period_s and trigger.sensor_cycles > 0
+    assert r.core.stats.cycles == trigger.cycles
+    text = r.summary(1.5, None, None)
+    assert "trigger:    sensor-synchronous, " in text and f"{trigger.fallbacks} fallback(s)" in text
+    status = sdnotify.read_status_file(status_path)
+    assert status["trigger"]["locked"] is trigger.locked
+    assert status["trigger"]["fallbacks"] == trigger.fallbacks
+    state = monitor.MonitorState(title="t")
+    state.load_process_status(status_path)
+    shown = _rendered(monitor.render(state, now_unix=status["unix_time_s"]))
+    assert "sensor sync" in shown and f"{trigger.fallbacks} fallback cycles" in shown

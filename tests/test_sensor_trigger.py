@@ -270,3 +270,10 @@ def test_bad_parameters_are_refused(kwargs):
 def test_deadline_needs_a_start():
     with pytest.raises(RuntimeError):
         _ = new_trigger().deadline
+
+
+def test_the_tolerance_is_configured_and_checked_against_the_period():
+    from firmware_py.config import ConfigError, load_config
+    assert load_config().runtime.sensor_tolerance_ms == pytest.approx(TOLERANCE_S * 1e3)
+    with pytest.raises(ConfigError, match="runtime.sensor_tolerance_ms"):
+        load_config(overrides={"runtime": {"sensor_tolerance_ms": 5.0}})
