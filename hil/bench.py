@@ -12,8 +12,19 @@ means little). Sections of the JSON object:
   (cycle start minus its deadline: p50, p99, max), overruns (deadlines skipped), and drift: the
   achieved period (least-squares slope of the cycle start times over the cycle index, so the
   end points' jitter does not count) against the nominal one, in ppm (negative: slower).
-  ``baseline_naive`` is the same loop with ``time.sleep(period)`` after each cycle, its lateness
-  measured against the same nominal grid t0 + k * period.
+  ``loop`` has one section per loop, all on the same sensor source (``SOURCE_DRIFT_PPM`` clock
+  drift, each frame jittered uniformly within +-``SOURCE_JITTER_S``): ``clock`` (the
+  ``ClockTrigger`` above), ``sensor`` (``SensorTrigger`` as ``run --trigger sensor`` runs it:
+  the receive wait bounded by its deadline; lateness is the start after the decision, i.e. after
+  the completing frame's reception or the fallback deadline; ``fallback_lateness_ms`` the
+  fallback cycles' alone; ``fallbacks`` their count, lock and tracking figures beside),
+  ``baseline_ratekeeper`` (the fair baseline a user would write, openpilot's Ratekeeper style:
+  the work, then sleep to the next deadline, ``next += period``, no skip) and
+  ``baseline_naive`` (``time.sleep(period)`` after each cycle, its lateness measured against the
+  same nominal grid t0 + k * period). Each has ``start_jitter_us``: |cycle start - the
+  least-squares line of the starts over the index| (against the loop's own achieved rate, so a
+  loop locked to the drifting sensors is not charged their drift), p50/p99/max; ``fallbacks`` is
+  null for the loops that have none.
 - ``cycle_compute_us``: one full cycle (every ``on_frame`` of the period's frames, then
   ``cycle()``) timed offline on the same recorded frames, with the configured GC mode. The
   per-stage breakdown (``STAGES``) comes from a second, instrumented core: the functions the
@@ -25,9 +36,10 @@ means little). Sections of the JSON object:
   instrumented cycle. ``stages_not_timed`` lists any stage that read 0 (a hook the core no longer
   calls). The production objects carry no hooks, so the instrumentation costs nothing when off;
   the instrumented total is reported so the wrappers' own cost is visible.
-- ``latency_us``: in the loop, reception of the last sensor frame before a cycle to the return
-  of ``bus.send`` of that cycle's DAMPER_CMD; with the clock trigger this is dominated by
-  where the sensors' phase puts their frames in the period (``plant.sensor_phase_s``), so the
+- ``latency_us``: per loop (``clock``, ``sensor``, ``baseline_ratekeeper``, ``baseline_naive``),
+  reception of the last sensor frame before a cycle to the return of ``bus.send`` of that
+  cycle's DAMPER_CMD, p50/p99/max; with a clock loop this is dominated by where the sensors'
+  phase puts their frames in the period (``plant.sensor_phase_s``, drifting at 100 ppm), so the
   split (waiting for the deadline, cycle start to send) is given too.
 - ``plant_realtime_factor``: simulated seconds per wall second of ``VehiclePlant.advance`` on
   ``iso-rough`` (semi-active damper, one command per control period, no CAN).
@@ -82,8 +94,16 @@ NAIVE_FEED_MARGIN = 0.10
 START_LEAD_S = 0.05
 LOG_CHANNEL = "vcan0"
 
+# The sensor source of every loop: the sensor ECU's clock this far off ours, each frame jittered
+# uniformly within +- this (issue figures for a production sensor cluster).
+SOURCE_DRIFT_PPM = 100.0
+SOURCE_JITTER_S = 0.5e-3
+
 TARGETS = {
     "lateness_p99_ms": 0.5,
+    "sensor_latency_p50_us": 300.0,
+    "sensor_latency_p99_us": 1000.0,
+    "sensor_fallback_lateness_p99_ms": 0.5,
     "abs_drift_ppm": 50.0,
     "cycle_compute_p99_us": 500.0,
     "plant_realtime_factor": 50.0,
@@ -287,12 +307,20 @@ def _captured_logs():
 # Loop: ClockTrigger versus a naive sleep loop, over the virtual bus
 # ------------------------------------------------------------------------------------------
 class _Feeder(threading.Thread):
-    """Replays recorded frames on its own bus at t0 + k * P + offset (absolute times)."""
+    """Replays recorded frames on its own bus at t0 + k * P (1 + drift) + offset + jitter
+    (absolute times): the sensor ECU's clock ``drift_ppm`` off ours (positive: slower), each
+    frame's jitter uniform in +-``jitter_s`` (seeded; frames of a set go out in due order)."""
 
-    def __init__(self, bus, per_cycle, period_s: float, t0: float, cycles: int, clock):
+    def __init__(self, bus, per_cycle, period_s: float, t0: float, cycles: int, clock, *,
+                 drift_ppm: float = 0.0, jitter_s: float = 0.0, seed: int = 1):
         super().__init__(name="bench-feeder", daemon=True)
-        self.bus, self.per_cycle, self.period_s, self.t0 = bus, per_cycle, period_s, t0
+        self.bus, self.per_cycle, self.t0 = bus, per_cycle, t0
+        self.period_s = period_s * (1.0 + drift_ppm * 1e-6)
         self.cycles = min(cycles, len(per_cycle))
+        rng = np.random.default_rng(seed)
+        self.schedule = [sorted((offset + rng.uniform(-jitter_s, jitter_s), frame_id, data)
+                                for offset, frame_id, data in frames)
+                         for frames in per_cycle[:self.cycles]]
         self.clock = clock
         self.stop_event = threading.Event()
         self.sent = 0
@@ -303,7 +331,7 @@ class _Feeder(threading.Thread):
         clock, bus, period = self.clock, self.bus, self.period_s
         try:
             for k in range(self.cycles):
-                for offset, frame_id, data in self.per_cycle[k]:
+                for offset, frame_id, data in self.schedule[k]:
                     due = self.t0 + k * period + offset
                     now = clock()
                     while now < due:
@@ -351,8 +379,19 @@ def _drift_ppm(starts: list[float], period_s: float) -> float:
     return float((period_s / slope - 1.0) * 1e6)
 
 
+def _start_jitter_us(starts: list[float]) -> dict:
+    """|cycle start - its place on the least-squares line of the starts over the index|: the
+    jitter against the loop's own achieved rate (a sensor-locked loop runs at the sensors')."""
+    t = np.asarray(starts, float)
+    if t.size < 3:
+        return _percentiles([], 1e6)
+    index = np.arange(t.size, dtype=float)
+    slope, intercept = np.polyfit(index, t - t[0], 1)
+    return _percentiles(np.abs(t - t[0] - (intercept + slope * index)), 1e6)
+
+
 def _loop_figures(lateness_s, starts, period_s: float, overruns: int, rx_last, tx_done,
-                  cycle_start) -> dict:
+                  cycle_start, fallbacks: int | None = None) -> dict:
     late = _percentiles(lateness_s, 1e3)
     latency = [tx - rx for rx, tx in zip(rx_last, tx_done) if rx is not None]
     wait = [cs - rx for rx, cs in zip(rx_last, cycle_start) if rx is not None]
@@ -362,6 +401,8 @@ def _loop_figures(lateness_s, starts, period_s: float, overruns: int, rx_last, t
         "lateness_p50_ms": late["p50"], "lateness_p99_ms": late["p99"], "lateness_max_ms": late["max"],
         "overruns": int(overruns),
         "drift_ppm": _drift_ppm(starts, period_s),
+        "start_jitter_us": _start_jitter_us(starts),
+        "fallbacks": fallbacks,
         "latency_us": {**{k: v for k, v in _percentiles(latency, 1e6).items()},
                        "wait_for_deadline_us_p50": _percentiles(wait, 1e6)["p50"],
                        "cycle_start_to_send_us_p50": _percentiles(to_send, 1e6)["p50"],
@@ -422,7 +463,7 @@ def bench_clock_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
                 state["last_rx"] = stamp
 
     t0 = clock() + START_LEAD_S
-    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles, clock)
+    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles, clock, **_SOURCE)
     try:
         trigger.start(t0)
         feeder.start()
@@ -464,7 +505,7 @@ def bench_naive_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
     sensor_ids = _sensor_ids()
     feed_cycles = int(cycles * (1.0 + NAIVE_FEED_MARGIN)) + 10
     t0 = clock() + START_LEAD_S
-    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, feed_cycles, clock)
+    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, feed_cycles, clock, **_SOURCE)
     try:
         feeder.start()
         time.sleep(max(0.0, t0 - clock()))
@@ -496,6 +537,136 @@ def bench_naive_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
     slots = int(math.floor((starts[-1] - t0) / period)) if cycles else 0
     overruns = max(0, slots - cycles)
     return _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, call_start)
+
+
+def bench_ratekeeper_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict:
+    """The fair baseline a user would write, openpilot's ``Ratekeeper`` style: the work, then
+    sleep to the next deadline (accumulated ``next += period``), never skipping one."""
+    from firmware_py.runtime import ControllerCore  # noqa: PLC0415
+
+    clock = time.monotonic
+    period = float(config.runtime.period_s)
+    core = ControllerCore(config, mode)
+    ctrl_bus, feed_bus = _open_pair()
+    starts = [0.0] * cycles
+    lateness = [0.0] * cycles
+    rx_last: list = [None] * cycles
+    tx_done = [0.0] * cycles
+    sensor_ids = _sensor_ids()
+    t0 = clock() + START_LEAD_S
+    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles + 10, clock, **_SOURCE)
+    next_frame_time = t0
+    overruns = 0
+    try:
+        feeder.start()
+        for i in range(cycles):
+            next_frame_time += period
+            remaining = next_frame_time - clock()
+            if remaining > 0:
+                time.sleep(remaining)
+            starts[i] = now = clock()
+            lateness[i] = now - next_frame_time
+            overruns += lateness[i] >= period
+            last = None
+            while (msg := ctrl_bus.recv(timeout=0.0)) is not None:
+                stamp = _receive_into(core, msg, clock)
+                if msg.arbitration_id in sensor_ids:
+                    last = stamp
+            frames = core.cycle(next_frame_time, lateness_s=lateness[i])
+            rx_last[i] = last
+            tx_done[i] = _send_frames(ctrl_bus, frames, clock)
+    finally:
+        feeder.stop_event.set()
+        feeder.join(timeout=2.0)
+        ctrl_bus.shutdown()
+        feed_bus.shutdown()
+    if feeder.error is not None:
+        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+    return _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, starts)
+
+
+def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict:
+    """The runtime's SensorTrigger as ``firmware_py run --trigger sensor`` runs it: the receive
+    wait bounded by the trigger's deadline, a cycle on the complete set or at the fallback."""
+    from firmware_py.runtime import ControllerCore  # noqa: PLC0415
+    from firmware_py.sensor_trigger import SensorTrigger  # noqa: PLC0415
+
+    clock = time.monotonic
+    period = float(config.runtime.period_s)
+    core = ControllerCore(config, mode)
+    trigger = SensorTrigger(period, config.runtime.sensor_tolerance_ms * 1e-3)
+    ctrl_bus, feed_bus = _open_pair()
+    starts: list[float] = []
+    lateness: list[float] = []
+    fallback_lateness: list[float] = []
+    rx_last: list = []
+    tx_done: list[float] = []
+    overruns = 0
+    state = {"last_rx": None, "t_cycle": -math.inf}
+
+    def run_cycle(start) -> None:
+        nonlocal overruns
+        now = clock()
+        late = max(0.0, now - start.t_s)
+        overrun = late >= period or start.skipped > 0
+        overruns += max(start.skipped, 1) if overrun else 0
+        starts.append(now)
+        lateness.append(late)
+        if start.fallback:
+            fallback_lateness.append(late)
+        # never backwards, whatever the schedule tracker re-seeded (as the runner does)
+        state["t_cycle"] = max(start.t_s, state["t_cycle"])
+        frames = core.cycle(state["t_cycle"], lateness_s=late, overrun=overrun)
+        rx_last.append(state["last_rx"])
+        state["last_rx"] = None
+        tx_done.append(_send_frames(ctrl_bus, frames, clock))
+
+    t0 = clock() + START_LEAD_S
+    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles + 10, clock, **_SOURCE)
+    sensor_ids = _sensor_ids()
+    gc_control = bool(config.runtime.gc_freeze)
+    try:
+        with _gc_mode(gc_control):
+            trigger.start(t0)
+            feeder.start()
+            while len(starts) < cycles:
+                msg = ctrl_bus.recv(timeout=max(trigger.deadline - clock(), 0.0))
+                if msg is None:
+                    start = trigger.poll(clock())
+                else:
+                    stamp = clock()
+                    due = trigger.poll(stamp)
+                    if due is not None:
+                        run_cycle(due)
+                    core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, msg.is_extended_id,
+                                  msg.is_error_frame, msg.is_remote_frame)
+                    if msg.arbitration_id in sensor_ids:
+                        state["last_rx"] = stamp
+                    start = trigger.on_frame(msg.arbitration_id, stamp)
+                if start is not None and len(starts) < cycles:
+                    run_cycle(start)
+                if gc_control and trigger.deadline - clock() > period / 2:
+                    gc.collect(0)
+    finally:
+        feeder.stop_event.set()
+        feeder.join(timeout=2.0)
+        ctrl_bus.shutdown()
+        feed_bus.shutdown()
+    if feeder.error is not None:
+        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+    out = _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, starts,
+                        fallbacks=trigger.fallbacks)
+    out["fallback_lateness_ms"] = _percentiles(fallback_lateness, 1e3)
+    out["locked_at_end"] = trigger.locked
+    out["locks_lost"] = trigger.locks_lost
+    out["phase_error_max_locked_us"] = trigger.phase_error_max_s * 1e6
+    out["tracked_period_ppm"] = (trigger.period_s / period - 1.0) * 1e6
+    out["late_frames"] = trigger.late_frames
+    out["feeder_late_max_ms"] = feeder.late_max_s * 1e3
+    return out
+
+
+_SOURCE = {"drift_ppm": SOURCE_DRIFT_PPM, "jitter_s": SOURCE_JITTER_S}
 
 
 def _sensor_ids() -> frozenset:
@@ -790,13 +961,24 @@ def _target(value, limit, passed) -> dict:
 
 
 def evaluate_targets(result: dict) -> dict:
-    loop, replay_ = result["loop"], result["replay"]
+    loop, replay_ = result["loop"]["clock"], result["replay"]
     lat, drift = loop["lateness_p99_ms"], loop["drift_ppm"]
+    sensor_latency = result["latency_us"]["sensor"]
+    s50, s99 = sensor_latency["p50"], sensor_latency["p99"]
+    fb99 = result["loop"]["sensor"]["fallback_lateness_ms"]["p99"]
     cyc = result["cycle_compute_us"]["p99"]
     rf = result["plant_realtime_factor"]
     ratio, x_rt = replay_["ratio_to_baseline"], replay_["x_realtime"]
     return {
         "lateness_p99_ms": _target(lat, f"<= {TARGETS['lateness_p99_ms']}", lat <= TARGETS["lateness_p99_ms"]),
+        "sensor_latency_p50_us": _target(s50, f"<= {TARGETS['sensor_latency_p50_us']}",
+                                         s50 is not None and s50 <= TARGETS["sensor_latency_p50_us"]),
+        "sensor_latency_p99_us": _target(s99, f"<= {TARGETS['sensor_latency_p99_us']}",
+                                         s99 is not None and s99 <= TARGETS["sensor_latency_p99_us"]),
+        # no fallback cycle at all: nothing was late, the target holds
+        "sensor_fallback_lateness_p99_ms": _target(
+            0.0 if fb99 is None else fb99, f"<= {TARGETS['sensor_fallback_lateness_p99_ms']}",
+            fb99 is None or fb99 <= TARGETS["sensor_fallback_lateness_p99_ms"]),
         "abs_drift_ppm": _target(abs(drift), f"<= {TARGETS['abs_drift_ppm']}", abs(drift) <= TARGETS["abs_drift_ppm"]),
         "cycle_compute_p99_us": _target(cyc, f"<= {TARGETS['cycle_compute_p99_us']}",
                                         cyc <= TARGETS["cycle_compute_p99_us"]),
@@ -848,6 +1030,10 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
         stages = bench_stages(config, traffic, cycles, mode)
         _say(progress, f"clock-trigger loop, {cycles} cycles ({cycles * period:.0f} s)")
         loop = bench_clock_loop(config, traffic, cycles, mode)
+        _say(progress, f"sensor-trigger loop, {cycles} cycles")
+        sensor = bench_sensor_loop(config, traffic, cycles, mode)
+        _say(progress, f"Ratekeeper-style loop, {cycles} cycles")
+        ratekeeper = bench_ratekeeper_loop(config, traffic, cycles, mode)
         _say(progress, f"naive sleep loop, {cycles} cycles")
         naive = bench_naive_loop(config, traffic, cycles, mode)
     realtime["applies_to"] = ("cycle_compute_us, loop, latency_us; plant and replay run with "
@@ -866,18 +1052,19 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
                                repeats, progress)
         replay_["log_bytes"] = size
 
-    latency = loop.pop("latency_us")
-    naive_latency = naive.pop("latency_us")
-    naive["latency_us"] = naive_latency
+    loops = {"clock": loop, "sensor": sensor, "baseline_ratekeeper": ratekeeper,
+             "baseline_naive": naive}
+    latency = {name: section.pop("latency_us") for name, section in loops.items()}
     result = {
-        "loop": {**loop, "baseline_naive": naive},
+        "loop": loops,
         "cycle_compute_us": {**_percentiles(compute, 1e6), "cycles": len(compute), **stages},
         "latency_us": latency,
         "plant_realtime_factor": plant["realtime_factor"],
         "plant": plant,
         "replay": replay_,
         "traffic": {"source": traffic.source, "recorded_s": traffic.duration_s,
-                    "frames": len(traffic.frames)},
+                    "frames": len(traffic.frames), "sensor_drift_ppm": SOURCE_DRIFT_PPM,
+                    "sensor_jitter_ms": SOURCE_JITTER_S * 1e3},
         "realtime": realtime,
         "machine": machine_info(),
         "parameters": {"cycles": cycles, "replay_minutes": replay_minutes, "plant_seconds": plant_seconds,
@@ -890,21 +1077,30 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
 
 
 def format_text(r: dict) -> str:
-    loop, naive, cyc, rep = r["loop"], r["loop"]["baseline_naive"], r["cycle_compute_us"], r["replay"]
+    loops, cyc, rep = r["loop"], r["cycle_compute_us"], r["replay"]
+    names = ("clock", "sensor", "baseline_ratekeeper", "baseline_naive")
     lines = [
         f"machine: {r['machine']['cpu_model']}, {r['machine']['cores_logical']} cores, {r['machine']['python']}",
         f"realtime: {r['realtime']['policy']} prio {r['realtime']['priority']}, CPUs {r['realtime']['cpu_affinity']}, "
         f"gc {r['realtime']['gc_mode']}",
         "",
-        f"{'loop (' + str(loop['cycles']) + ' cycles)':<28}{'ClockTrigger':>14}{'naive sleep':>14}",
+        f"sensors: {r['traffic']['sensor_drift_ppm']:g} ppm drift, +-{r['traffic']['sensor_jitter_ms']:g} ms jitter",
+        f"{'loop (' + str(loops['clock']['cycles']) + ' cycles)':<28}{'clock':>12}{'sensor':>12}"
+        f"{'ratekeeper':>12}{'naive':>12}",
     ]
-    for key, unit in (("lateness_p50_ms", "ms"), ("lateness_p99_ms", "ms"), ("lateness_max_ms", "ms"),
-                      ("overruns", ""), ("drift_ppm", "ppm")):
-        lines.append(f"  {key:<26}{loop[key]:>14.3f}{naive[key]:>14.3f}" if unit else
-                     f"  {key:<26}{loop[key]:>14d}{naive[key]:>14d}")
+
+    def row(key, values, fmt):
+        lines.append(f"  {key:<26}" + "".join(f"{'-' if v is None else format(v, fmt):>12}" for v in values))
+
+    for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "drift_ppm"):
+        row(key, [loops[n][key] for n in names], ".3f")
+    row("overruns", [loops[n]["overruns"] for n in names], "d")
+    row("fallbacks", [loops[n]["fallbacks"] for n in names], "d")
+    for q in ("p50", "p99"):
+        row(f"start_jitter_{q}_us", [loops[n]["start_jitter_us"][q] for n in names], ".0f")
+    for q in ("p50", "p99"):
+        row(f"latency rx->cmd {q} us", [r["latency_us"][n][q] for n in names], ".0f")
     lines += [
-        f"latency rx->DAMPER_CMD: p50 {r['latency_us']['p50']:.0f} us, p99 {r['latency_us']['p99']:.0f} us "
-        f"(of which cycle start->send p50 {r['latency_us']['cycle_start_to_send_us_p50']:.0f} us)",
         f"cycle compute: p50 {cyc['p50']:.0f} us, p99 {cyc['p99']:.0f} us, max {cyc['max']:.0f} us",
     ]
     for name, s in cyc["stages_us"].items():

@@ -38,13 +38,46 @@ def _is_number(value) -> bool:
     return isinstance(value, NUMBER) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def test_loop_figures_for_trigger_and_baseline(result):
-    for section in (result["loop"], result["loop"]["baseline_naive"]):
+LOOPS = ("clock", "sensor", "baseline_ratekeeper", "baseline_naive")
+
+
+def test_loop_figures_for_triggers_and_baselines(result):
+    assert set(result["loop"]) == set(LOOPS)
+    for name in LOOPS:
+        section = result["loop"][name]
         assert section["cycles"] == BENCH_CYCLES
         assert isinstance(section["overruns"], int) and section["overruns"] >= 0
         for key in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "drift_ppm"):
             assert _is_number(section[key]), key
         assert section["lateness_p50_ms"] <= section["lateness_p99_ms"] <= section["lateness_max_ms"]
+        jitter = section["start_jitter_us"]
+        assert 0 <= jitter["p50"] <= jitter["p99"] <= jitter["max"]
+        latency = result["latency_us"][name]
+        assert _is_number(latency["p50"]) and latency["p50"] <= latency["p99"]
+    sensor = result["loop"]["sensor"]
+    assert isinstance(sensor["fallbacks"], int) and 0 <= sensor["fallbacks"] <= BENCH_CYCLES
+    assert all(result["loop"][n]["fallbacks"] is None for n in LOOPS if n != "sensor")
+    assert isinstance(sensor["locked_at_end"], bool)
+
+
+def test_the_start_jitter_is_the_distance_from_the_achieved_schedule():
+    index = np.arange(200)
+    offsets = np.where(index % 2, 1e-4, -1e-4)
+    starts = 5.0 + index * 0.010001 + offsets          # any rate: only the scatter counts
+    jitter = bench._start_jitter_us(list(starts))
+    assert jitter["p50"] == pytest.approx(100.0, rel=0.02)
+    assert jitter["max"] == pytest.approx(100.0, rel=0.02)
+    assert bench._start_jitter_us([1.0, 2.0])["p50"] is None
+
+
+def test_the_feeder_drifts_and_jitters_as_configured():
+    per_cycle = [[(0.002, 0x110, b""), (0.0022, 0x120, b""), (0.0024, 0x121, b"")]] * 50
+    feeder = bench._Feeder(None, per_cycle, 0.01, 0.0, 50, None, drift_ppm=100.0, jitter_s=5e-4, seed=3)
+    assert feeder.period_s == pytest.approx(0.01 * (1 + 100e-6))
+    offsets = np.array([[o for o, _, _ in frames] for frames in feeder.schedule])
+    assert np.all(np.diff(offsets, axis=1) >= 0)                     # sent in due order
+    assert np.abs(offsets - 0.0022).max() <= 0.0002 + 5e-4 + 1e-12
+    assert offsets.std() > 1e-4
 
 
 def test_cycle_compute_latency_plant_replay(result):
@@ -54,7 +87,9 @@ def test_cycle_compute_latency_plant_replay(result):
     assert cyc["stages_not_timed"] == []
     for stage in cyc["stages_us"].values():
         assert _is_number(stage["p50"]) and _is_number(stage["p99"]) and _is_number(stage["mean"])
-    assert _is_number(result["latency_us"]["p50"]) and _is_number(result["latency_us"]["p99"])
+    assert set(result["latency_us"]) == set(LOOPS)
+    for name in ("clock", "sensor"):
+        assert _is_number(result["latency_us"][name]["p50"]) and _is_number(result["latency_us"][name]["p99"])
     assert _is_number(result["plant_realtime_factor"]) and result["plant_realtime_factor"] > 0
     rep = result["replay"]
     for key in ("frames_per_s", "baseline_decode_frames_per_s", "ratio_to_baseline", "x_realtime"):
