@@ -183,3 +183,21 @@ def test_a_controller_process_joins_a_driving_vehicle(config, tmp_path):
     active = [t for t, s in states if s == int(ControllerState.ACTIVE)]
     # INIT for the warm-up (to a cycle: the first status on the log may be its second cycle)
     assert active and active[0] - states[0][0] >= HEAVE_WARM_UP_S - 0.015
+
+
+def test_after_a_gap_safe_lasts_the_warm_up_of_the_restarted_estimates(tmp_path):
+    # A recovery debounce shorter than the warm-up: SAFE must last until the law, which restarts
+    # its filters after the gap in its inputs, is ready again.
+    from hil.faults import FaultInjector
+    from hil.record import read_bus_trace
+    config = load_config(overrides={"supervision": {"recovery_debounce_s": 0.1}})
+    run_closed_loop(config, "sky-ra", "iso-rough", duration_s=2.5, seed=1, out_dir=tmp_path, write_report=False,
+                    start_at_rest=False, tap=FaultInjector(["loss-imu-accel@1.5+0.2"]))
+    trace = read_bus_trace(tmp_path / "can.log")
+    t, state = np.asarray(trace.status_t), np.asarray(trace.status_state)
+    safe = t[state == "SAFE"]
+    assert safe.size and 1.5 < safe[0] < 1.6
+    back = t[(t > safe[0]) & (state == "ACTIVE")][0]
+    # frames again from 1.7 s: without the warm-up the debounce alone would allow ACTIVE at 1.8 s
+    assert back >= 1.7 + HEAVE_WARM_UP_S - 0.02
+    assert back <= 1.7 + HEAVE_WARM_UP_S + 0.05

@@ -33,7 +33,37 @@ Strut deflection rate by the band-limited derivative w_s s / (s + w_s) at
 1 Hz, 27° at 10 Hz). Damper relative velocity at the wheel, extension positive:
 v_rel = ż2 − ż1 = −(d defl / dt) / MR (deflection is compression +, MR = strut travel per wheel
 travel from the kinematic map). An invalid corner holds its last value; when it returns its filter
-restarts on the first valid sample (no derivative kick from the gap).
+restarts on the first valid sample (no derivative kick from the gap): its rate reads 0 on that
+sample and the finite difference from the next (``filters``: no rest assumption).
+
+Start-up (joining a vehicle that already drives)
+------------------------------------------------
+Nothing may be taken for a steady state at the first sample. Formerly every filter started "as if
+its input had been constant forever": the heave high-pass took the first vertical acceleration
+(about 1 m/s² on a rough road) for the accelerometer's offset and the 0.05 Hz leaky integrator
+integrated it for seconds: 0.3-3 m/s RMS of heave-velocity error 2...6 s after a start on
+iso-rough, against 0.13-0.18 m/s of true heave velocity, and decisions uncorrelated with the
+ideal skyhook decision (``hil.join``).
+
+* Derivatives and low-passes (rates, ω̇, attitude): primed on the ramp through their first two
+  samples (``FirstOrderFilter``); the attitude starts at the strut attitude.
+* Heave chain (``HeaveVelocityFilter``): the nominal filters from the prior "no offset, no
+  velocity" (their input and output zero before the first sample): the first acceleration is
+  motion. What the joined estimate then lacks is the memory an uninterrupted one has, its low-
+  frequency velocity (the body follows the road's long waves) and its learnt offset; that
+  difference decays with the double corner (e^(−w_h t): 53 % after 2 s). Measured (replay of the
+  same drives, iso-rough seeds 1-3, 18 joins, ideal-decision correlation / heave error in
+  [join + 2 s, join + 4 s]): 0.483 / 0.076 m/s against 0.497 / 0.064 m/s uninterrupted. A
+  fast-then-slow warm-up corner (both filters from 0.1...4 Hz down to 0.05 Hz over 0.8...5 s,
+  or the high-pass alone) and a least-squares estimate of the initial velocity over the first
+  0.5...2 s (zero-mean velocity) both measured worse in that window (0.41-0.48 / 0.08-0.14 m/s):
+  a high corner hands its distorted state to the slow one, and the velocity is not zero-mean over
+  a second or two. The prior is the best of those measured.
+* ``ready``: the derivatives have their second sample and the heave chain ``HEAVE_WARM_UP_S``
+  (0.4 s) of samples: measured as above, the ungated decisions correlate 0.29 with the ideal in
+  the first 0.2 s after a join and 0.43 in 0.2-0.4 s (uninterrupted: 0.43, 0.51), from 0.4 s on
+  within 0.035 of the uninterrupted ones. The runtime stays in INIT, at the fail-safe current,
+  until the control law is ready (``ControlLaw.ready``).
 """
 from __future__ import annotations
 
@@ -42,8 +72,8 @@ import math
 from firmware_py.control.allocation import invert_in_place
 from firmware_py.control.filters import FirstOrderFilter
 
-# Time from the first sample until the heave estimate counts as trustworthy (module docstring,
-# "Start-up").
+# Samples (as time) from the first one until the estimates count as trustworthy (module docstring,
+# "Start-up": measured on joins while driving).
 HEAVE_WARM_UP_S = 0.4
 
 NO_CORNER_LOST = -1
