@@ -4,7 +4,9 @@ project's own plant (lockstep, virtual bus, real frames), scored against the pla
 Measured with the former start-up (every filter primed on its first sample as if the input had
 been constant forever, ACTIVE on the first cycle), iso-rough seed 1, joins at 6, 11, 16 s, window
 [join + 2 s, join + 6 s]: decision correlations -0.10, 0.15, 0.06 against 0.43, 0.45, 0.43
-uninterrupted; heave-velocity errors 1.3, 2.2, 3.2 m/s RMS against 0.04-0.06.
+uninterrupted; heave-velocity errors 1.3, 2.2, 3.2 m/s RMS against 0.04-0.06. With the start-up
+that assumes no rest (firmware_py.control.estimator, "Start-up"): 0.42, 0.37, 0.38 against 0.44,
+0.45, 0.42, and 0.079, 0.102, 0.100 m/s against 0.057, 0.046, 0.061.
 """
 from __future__ import annotations
 

@@ -41,9 +41,11 @@ Start-up (joining a vehicle that already drives)
 Nothing may be taken for a steady state at the first sample. Formerly every filter started "as if
 its input had been constant forever": the heave high-pass took the first vertical acceleration
 (about 1 m/s² on a rough road) for the accelerometer's offset and the 0.05 Hz leaky integrator
-integrated it for seconds: 0.3-3 m/s RMS of heave-velocity error 2...6 s after a start on
-iso-rough, against 0.13-0.18 m/s of true heave velocity, and decisions uncorrelated with the
-ideal skyhook decision (``hil.join``).
+integrated it for seconds. Closed loop (``hil.join``: iso-rough seeds 1-3, joins at 6, 11, 16 s,
+window [join + 2 s, join + 6 s]) that gave 1.18 m/s RMS of heave-velocity error (0.06-3.2)
+against 0.15 m/s of true heave velocity, and a correlation with the ideal skyhook decision of
+0.06 (-0.14...0.42) against 0.45 uninterrupted; with the start-up below: 0.086 m/s (0.045-0.12)
+against 0.064 m/s uninterrupted, and 0.42 (0.35-0.51) against 0.45.
 
 * Derivatives and low-passes (rates, ω̇, attitude): primed on the ramp through their first two
   samples (``FirstOrderFilter``); the attitude starts at the strut attitude.
