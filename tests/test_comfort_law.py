@@ -206,6 +206,28 @@ def test_lift_off_weight_schedule():
     assert lift_off_weight(-0.95 * static, static, 0.6, 0.6) == 0.0       # full <= onset: off
 
 
+def test_lift_off_guard_in_the_law_is_ground_hook():
+    """With the guard fully on at any unloading: firm where the damper opposes the wheel's
+    velocity, soft where it would push the wheel along (end-stop guard off, outside v_eps)."""
+    law = make_law({"lift_off_onset": 0.0, "lift_off_full": 1e-3, "end_stop_zone_m": 0.0})
+    c_min, c_max, v_eps = law.realiser.c_min, law.realiser.c_max, law.realiser.v_eps
+    seen = {"firm": 0, "soft": 0}
+    for sample in random_sequence(13, 120, 0.1):
+        out = law.step(sample, COMFORT)
+        comfort = law.comfort
+        for j in range(4):
+            v = out.v_rel_m_per_s[j]
+            if comfort.lift_off[j] < 1.0 or abs(v) < v_eps:
+                continue
+            if comfort.wheel_velocity[j] * v < 0.0:
+                assert out.coefficient_wheel[j] == pytest.approx(c_max)
+                seen["firm"] += 1
+            else:
+                assert out.coefficient_wheel[j] == pytest.approx(c_min)
+                seen["soft"] += 1
+    assert seen["firm"] > 0 and seen["soft"] > 0
+
+
 def test_force_bounds_are_the_damper_range_and_blend_to_zero():
     c_lo, c_hi, inv_eps = 6000.0, 18000.0, 100.0
     assert force_bounds(0.5, c_lo, c_hi, inv_eps) == (-c_hi * 0.5, -c_lo * 0.5)

@@ -27,17 +27,21 @@ Per cycle (``ComfortLaw.step``; the estimators have already run for this sample)
      the unloading −ΔF / F_static goes from ``lift_off_onset`` to ``lift_off_full`` the corner
      goes to ground-hook two-state damping (firm where the damper opposes the wheel velocity,
      ż1 v < 0, soft where it would push the wheel along).
-6. Allocation: the four conditions (heave, pitch, roll, warp zero), saturation-aware: each
-   corner's force is bounded by what its damper can deliver at the current v_rel and bounds
-   (``force_bounds``), and a clipped corner's residual is re-allocated over the others with warp
-   zero first (``allocation.SaturationAwareAllocator``). One corner lost: the 3-corner weighted
-   least squares of the skyhook modes, then the bounds.
+6. Allocation: the four conditions (heave, pitch, roll, warp zero), then each corner's force
+   bounded by what its damper can deliver at the current v_rel and bounds (``force_bounds``).
+   With ``saturation_aware`` a clipped corner's residual is re-allocated over the others with
+   warp zero first (``allocation.SaturationAwareAllocator``); it measured worse in heave and
+   roll on iso-rough 10 km/h (default_config.toml has the figures), so the shipped
+   configuration keeps the per-corner clip. One corner lost: the
+   3-corner weighted least squares of the skyhook modes, then the bounds.
 7. Realisation: c = −F / v_rel within [c_lo, c_hi] (the force already lies within the bounds,
    so this is exact), the blend to c_lo within ``v_eps`` of v_rel = 0 is already part of the
    bounds; motion ratio and inverse damper map as the skyhook modes; the caller applies the slew
    limit.
 
-Pure functions over the law's typed state: no I/O, no clocks, deterministic.
+The skyhook modes' options ``controller.groundhook_zeta`` and ``coefficient_filter_hz`` do not
+apply here (the lift-off guard is this mode's road-holding term). Pure functions over the law's
+typed state: no I/O, no clocks, deterministic.
 """
 from __future__ import annotations
 
@@ -165,6 +169,7 @@ class ComfortLaw:
         self.force_hi = [0.0] * 4
         self.acceleration = [0.0, 0.0, 0.0]        # heave, pitch, roll at the RA origin
         self.dynamic_tire_load_N = [0.0] * 4
+        self.wheel_velocity = [0.0] * 4            # estimated ż1 per corner (m/s, up +)
         self.end_stop = [0.0] * 4                  # guard weights of the last cycle (diagnostics)
         self.lift_off = [0.0] * 4
         self.primed = False
@@ -217,6 +222,7 @@ class ComfortLaw:
             body_corner_a = acc[0] - arm_x[j] * acc[1] + arm_y[j] * acc[2]
             lagged = lags[j].update(body_corner_v) if primed else lags[j].restart(body_corner_v)
             wheel_v = lagged - v_rel[j]
+            self.wheel_velocity[j] = wheel_v
             wheel_a = wheel_acc[j].update(wheel_v) if primed else wheel_acc[j].restart(wheel_v)
             dyn[j] = self.corner_mass[j] * body_corner_a + self.wheel_mass[j] * wheel_a
             stop = end_stop_firmness(defl[j], rate[j], self.free_bump[j], self.free_rebound[j],
