@@ -23,8 +23,9 @@ Lock: ``lock_sets`` consecutive slots whose first arrival is within ``lock_thres
 prediction. Lost after ``unlock_missing`` consecutive slots without any frame (an outage) or
 ``unlock_outliers`` consecutive slots beyond the threshold (a phase step), which also re-seed
 the phase to the last arrival (capture), keeping the period. While locked, a single outlier moves
-the phase no more than an arrival at the threshold would; while not locked, the phase follows
-with the faster acquisition gain. Only arrivals within the threshold move the period.
+the phase and the period no more than an arrival at the threshold would (a symmetric clamp: a
+one-sided cut would bias the period, late frames being common and early ones rare); while not
+locked, the phase follows with the faster acquisition gain and the period is left alone.
 """
 from __future__ import annotations
 
@@ -231,22 +232,22 @@ class SensorTrigger:
                     self._unlock()
                 self._outlier_run = 0
                 self._phase += error            # capture: re-seed the phase, keep the period
-            elif self.locked:
-                self._phase += PHASE_GAIN * math.copysign(self.lock_threshold_s, error)
-            else:
-                self._phase += ACQUIRE_GAIN * error
+                return
+        else:
+            self._outlier_run = 0
+            self._good_run += 1
+        if not self.locked:
+            self._phase += ACQUIRE_GAIN * error
+            if self._good_run >= self.lock_sets:
+                self.locked = True
+                self.locks_acquired += 1
             return
-        self._outlier_run = 0
-        self._good_run += 1
-        if self.locked:
-            self.phase_error_max_s = max(self.phase_error_max_s, abs(error))
-        self._phase += (PHASE_GAIN if self.locked else ACQUIRE_GAIN) * error
+        self.phase_error_max_s = max(self.phase_error_max_s, abs(error))
+        clamped = min(max(error, -self.lock_threshold_s), self.lock_threshold_s)
+        self._phase += PHASE_GAIN * clamped
         limit = PERIOD_LIMIT * self.nominal_period_s
-        self.period_s = min(max(self.period_s + PERIOD_GAIN * error, self.nominal_period_s - limit),
+        self.period_s = min(max(self.period_s + PERIOD_GAIN * clamped, self.nominal_period_s - limit),
                             self.nominal_period_s + limit)
-        if not self.locked and self._good_run >= self.lock_sets:
-            self.locked = True
-            self.locks_acquired += 1
 
     def _unlock(self) -> None:
         self.locked = False

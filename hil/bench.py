@@ -37,8 +37,9 @@ means little). Sections of the JSON object:
   calls). The production objects carry no hooks, so the instrumentation costs nothing when off;
   the instrumented total is reported so the wrappers' own cost is visible.
 - ``latency_us``: per loop (``clock``, ``sensor``, ``baseline_ratekeeper``, ``baseline_naive``),
-  reception of the last sensor frame before a cycle to the return of ``bus.send`` of that
-  cycle's DAMPER_CMD, p50/p99/max; with a clock loop this is dominated by where the sensors'
+  from the last sensor frame before a cycle going onto the bus (the feeder's clock reading at
+  its send, so a loop that reads its queue only at its deadline is charged the wait) to the
+  return of ``bus.send`` of that cycle's DAMPER_CMD, p50/p99/max; with a clock loop this is dominated by where the sensors'
   phase puts their frames in the period (``plant.sensor_phase_s``, drifting at 100 ppm), so the
   split (waiting for the deadline, cycle start to send) is given too.
 - ``plant_realtime_factor``: simulated seconds per wall second of ``VehiclePlant.advance`` on
@@ -323,9 +324,17 @@ class _Feeder(threading.Thread):
                          for frames in per_cycle[:self.cycles]]
         self.clock = clock
         self.stop_event = threading.Event()
+        # (frame_id, data) -> our clock when it went onto the bus: latency is measured from
+        # there, not from when a loop got round to reading it (a loop draining its queue only
+        # at its deadline would otherwise hide its wait)
+        self.sent_at: dict[tuple[int, bytes], float] = {}
         self.sent = 0
         self.late_max_s = 0.0
         self.error: BaseException | None = None
+
+    def on_bus_at(self, msg, default: float) -> float:
+        """When ``msg`` was sent onto the bus (our clock), else ``default``."""
+        return self.sent_at.get((msg.arbitration_id, bytes(msg.data)), default)
 
     def run(self) -> None:
         clock, bus, period = self.clock, self.bus, self.period_s
@@ -340,6 +349,7 @@ class _Feeder(threading.Thread):
                     if self.stop_event.is_set():
                         return
                     self.late_max_s = max(self.late_max_s, now - due)
+                    self.sent_at[(frame_id, data)] = now
                     bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
                     self.sent += 1
                 # The controller's frames reach this bus too: keep its queue short.
@@ -460,7 +470,7 @@ def bench_clock_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
                 return
             stamp = _receive_into(core, msg, clock)
             if msg.arbitration_id in sensor_ids:
-                state["last_rx"] = stamp
+                state["last_rx"] = feeder.on_bus_at(msg, stamp)
 
     t0 = clock() + START_LEAD_S
     feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles, clock, **_SOURCE)
@@ -521,7 +531,7 @@ def bench_naive_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
                     break
                 stamp = _receive_into(core, msg, clock)
                 if msg.arbitration_id in sensor_ids:
-                    last = stamp
+                    last = feeder.on_bus_at(msg, stamp)
             call_start[i] = t_call = clock()
             frames = core.cycle(t_call)
             rx_last[i] = last
@@ -571,7 +581,7 @@ def bench_ratekeeper_loop(config, traffic: SensorTraffic, cycles: int, mode=None
             while (msg := ctrl_bus.recv(timeout=0.0)) is not None:
                 stamp = _receive_into(core, msg, clock)
                 if msg.arbitration_id in sensor_ids:
-                    last = stamp
+                    last = feeder.on_bus_at(msg, stamp)
             frames = core.cycle(next_frame_time, lateness_s=lateness[i])
             rx_last[i] = last
             tx_done[i] = _send_frames(ctrl_bus, frames, clock)
@@ -641,7 +651,7 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
                     core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, msg.is_extended_id,
                                   msg.is_error_frame, msg.is_remote_frame)
                     if msg.arbitration_id in sensor_ids:
-                        state["last_rx"] = stamp
+                        state["last_rx"] = feeder.on_bus_at(msg, stamp)
                     start = trigger.on_frame(msg.arbitration_id, stamp)
                 if start is not None and len(starts) < cycles:
                     run_cycle(start)
