@@ -21,11 +21,13 @@ sees every cycle and judges the missing frames.
 
 Lock: ``lock_sets`` consecutive slots whose first arrival is within ``lock_threshold_s`` of the
 prediction. Lost after ``unlock_missing`` consecutive slots without any frame (an outage) or
-``unlock_outliers`` consecutive slots beyond the threshold (a phase step), which also re-seed
-the phase to the last arrival (capture), keeping the period. While locked, a single outlier moves
+``unlock_outliers`` consecutive slots beyond the threshold; when those agree with each other
+(within twice the threshold: a phase step; a stalled sender scatters its errors instead) they
+re-seed the phase to the last arrival (capture), keeping the period. While locked, a single outlier moves
 the phase and the period no more than an arrival at the threshold would (a symmetric clamp: a
 one-sided cut would bias the period, late frames being common and early ones rare); while not
-locked, the phase follows with the faster acquisition gain and the period is left alone.
+locked, the phase follows with the faster acquisition gain (clamped alike) and the period is
+left alone.
 """
 from __future__ import annotations
 
@@ -90,7 +92,7 @@ class SensorTrigger:
         self._served_unmeasured = False        # the previous slot was served with no frame
         self._good_run = 0
         self._missing_run = 0
-        self._outlier_run = 0
+        self._outliers: list[float] = []     # the consecutive errors beyond the threshold
         self.locked = False
         self.phase_error_s = 0.0               # last slot: first arrival - prediction
         self.phase_error_max_s = 0.0           # worst |error| while locked
@@ -224,26 +226,31 @@ class SensorTrigger:
     def _track(self, error: float) -> None:
         """One phase measurement (arrival - prediction) into the alpha-beta tracker."""
         self.phase_error_s = error
-        if abs(error) > self.lock_threshold_s:
+        threshold = self.lock_threshold_s
+        clamped = min(max(error, -threshold), threshold)
+        if abs(error) > threshold:
             self._good_run = 0
-            self._outlier_run += 1
-            if self._outlier_run >= self.unlock_outliers:
+            outliers = self._outliers
+            outliers.append(error)
+            del outliers[:-self.unlock_outliers]
+            if len(outliers) == self.unlock_outliers:
                 if self.locked:
                     self._unlock()
-                self._outlier_run = 0
-                self._phase += error            # capture: re-seed the phase, keep the period
-                return
+                # a phase step moves every arrival alike; a stalled sender scatters them
+                if max(outliers) - min(outliers) <= 2 * threshold:
+                    self._outliers = []
+                    self._phase += error        # capture: re-seed the phase, keep the period
+                    return
         else:
-            self._outlier_run = 0
+            self._outliers = []
             self._good_run += 1
         if not self.locked:
-            self._phase += ACQUIRE_GAIN * error
+            self._phase += ACQUIRE_GAIN * clamped
             if self._good_run >= self.lock_sets:
                 self.locked = True
                 self.locks_acquired += 1
             return
         self.phase_error_max_s = max(self.phase_error_max_s, abs(error))
-        clamped = min(max(error, -self.lock_threshold_s), self.lock_threshold_s)
         self._phase += PHASE_GAIN * clamped
         limit = PERIOD_LIMIT * self.nominal_period_s
         self.period_s = min(max(self.period_s + PERIOD_GAIN * clamped, self.nominal_period_s - limit),
@@ -253,4 +260,3 @@ class SensorTrigger:
         self.locked = False
         self.locks_lost += 1
         self._good_run = 0
-        self._outlier_run = 0

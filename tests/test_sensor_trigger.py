@@ -277,3 +277,37 @@ def test_the_tolerance_is_configured_and_checked_against_the_period():
     assert load_config().runtime.sensor_tolerance_ms == pytest.approx(TOLERANCE_S * 1e3)
     with pytest.raises(ConfigError, match="runtime.sensor_tolerance_ms"):
         load_config(overrides={"runtime": {"sensor_tolerance_ms": 5.0}})
+
+
+def test_scattered_late_sets_unlock_but_never_throw_the_schedule_about():
+    # a stalled sender: every third set 3 to 4.5 ms late, the others on time
+    arrivals = sensor_arrivals(3.0, jitter_s=0.2e-3, seed=23)
+    delays = np.random.default_rng(29).uniform(3e-3, 4.5e-3, len(arrivals))
+    scattered = sorted((t + (delays[i] if n % 3 == 0 and T0_S + 1.0 < t < T0_S + 2.0 else 0.0), f, n)
+                       for i, (t, f, n) in enumerate(arrivals))
+    trigger = new_trigger()
+    starts = play(trigger, scattered, 3.0)
+    # one cycle per instant: no schedule shift adds or drops one
+    assert len(starts) == len(last_arrival_by_instant(arrivals))
+    # the on-time sets still start their cycles on completion, the late ones at the fallback
+    during = [s for s, _ in starts if T0_S + 1.0 < s.t_s < T0_S + 2.0]
+    assert sum(not s.fallback for s in during) >= 0.6 * len(during)
+    assert trigger.locked and trigger.period_s == pytest.approx(PERIOD_S, rel=100e-6)
+
+
+def test_consecutive_scattered_outliers_unlock_without_a_capture():
+    trigger = new_trigger()
+    trigger.start(T0_S)
+    t = T0_S + 0.003
+    for n in range(12):                                    # locked on a clean schedule
+        for frame_id, offset in FRAME_OFFSETS_S.items():
+            trigger.on_frame(frame_id, t + n * PERIOD_S + offset)
+    assert trigger.locked
+    phase_before = trigger.expected_arrival_s
+    for j, late in enumerate((2e-3, 4.5e-3, 1.5e-3)):     # three slots late, each differently
+        n = 12 + j
+        assert trigger.poll(t + n * PERIOD_S + late) is not None
+        trigger.on_frame(STRUT_POS, t + n * PERIOD_S + late)
+    assert not trigger.locked and trigger.locks_lost == 1
+    # the phase moved by the clamped acquisition steps only, not by a re-seed
+    assert abs(trigger.expected_arrival_s - 3 * PERIOD_S - phase_before) < 3 * 1e-3 * 0.3 + 1e-4
