@@ -70,11 +70,15 @@ def test_quiet_healthy_imu_on_a_smooth_straight_road_is_never_stuck(track, strut
     assert core.stats.state_cycles[ControllerState.SAFE] == 0
     assert core.stats.state_cycles[ControllerState.DEGRADED] == 0
     if track != "iso8608-A":
-        # the scenario that matters: left = right, so roll is hardly excited and a roll channel
-        # holds one code longer than stuck_cycles while the heave and pitch channels move (the
-        # rule "stuck while any other signal moves" called it stuck)
-        assert max(longest["RollRate"], longest["AccelY"]) > stuck_cycles
+        # heave and pitch are excited on these roads, so their channels keep moving
         assert longest["AccelZ"] < stuck_cycles and longest["PitchRate"] < stuck_cycles
+    if track != "iso8608-A" and strut_noise_mm == 0.0:
+        # the scenario that matters: left = right, so roll is not excited and a roll channel holds
+        # one code longer than stuck_cycles while the heave and pitch channels move (the rule
+        # "stuck while any other signal moves" called it stuck). With strut noise the law's roll
+        # commands shake the body by a few LSB now and then, so how long a roll code holds there
+        # depends on the estimator and the law; that case only checks that no alarm is raised.
+        assert max(longest["RollRate"], longest["AccelY"]) > stuck_cycles
     if strut_noise_mm == 0.0:
         # noise-free struts: the law commands no roll at all, the roll channels never move
         assert min(longest["RollRate"], longest["AccelY"]) > 3 * stuck_cycles
