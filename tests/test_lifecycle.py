@@ -783,3 +783,28 @@ def test_the_sensor_trigger_runs_on_the_demo_sensors_and_reports_it(tmp_path, re
     state.load_process_status(status_path)
     shown = _rendered(monitor.render(state, now_unix=status["unix_time_s"]))
     assert "sensor sync" in shown and f"{trigger.fallbacks} fallback cycles" in shown
+
+
+def test_a_receive_error_on_the_sensor_loop_is_a_bus_error_and_the_loop_goes_on(tmp_path, restore_signals):
+    holder = {}
+
+    def bus_factory(spec):
+        bus = runner.open_bus(spec)
+        runner_ = holder.get("runner")
+        if runner_ is not None and "injector" not in holder:
+            def inject():
+                time.sleep(0.5)
+                runner_.receiver.queue.put((None, can.CanError("injected receive failure")))
+            holder["injector"] = threading.Thread(target=inject, daemon=True)
+            holder["injector"].start()
+        return bus
+
+    channel = f"life-{uuid.uuid4().hex[:8]}"
+    argv = ["--interface", "virtual", "--channel", channel, "--trigger", "sensor", "--scenario", "demo",
+            "--duration", "1.0", "-q"]
+    r = runner.Runner(runner.build_parser().parse_args(argv), CONFIG, bus_factory=bus_factory)
+    holder["runner"] = r
+    assert r.run() == runner.EXIT_OK
+    assert any("injected receive failure" in reason for reason in r.core.stats.bus_errors)
+    # the loop kept cycling after it: about one cycle per period over the whole run
+    assert r.core.stats.cycles >= 0.8 / CONFIG.runtime.period_s and r.fail_safe_sends == 1
