@@ -149,6 +149,9 @@ def test_skyhook_demand_at_equilibrium_and_add_switch():
     assert mixed_sh_add_signal(0.01, 2.0, alpha, 3.0) == pytest.approx(3.0 * alpha * 2.0)
     assert mixed_sh_add_signal(0.01, 2.0, 0.0, 1.0) == 0.01           # no crossover: skyhook
     assert mixed_sh_add_signal(-0.01, -2.0, alpha, 1.0) == -mixed_sh_add_signal(0.01, 2.0, alpha, 1.0)
+    # a quiet mode: α a below the noise floor stays skyhook, above it switches
+    assert mixed_sh_add_signal(0.001, 0.05, alpha, 1.0, 0.01) == 0.001
+    assert mixed_sh_add_signal(0.001, 0.5, alpha, 1.0, 0.01) == pytest.approx(alpha * 0.5)
 
 
 def test_roll_critical_damping_includes_the_bars():

@@ -64,11 +64,13 @@ def smoothstep(u: float) -> float:
     return u * u * (3.0 - 2.0 * u)
 
 
-def mixed_sh_add_signal(velocity: float, acceleration: float, alpha_s: float, add_gain: float) -> float:
-    """The signal the mode's demand opposes: the velocity (skyhook) while v² ≥ α² a², else
+def mixed_sh_add_signal(velocity: float, acceleration: float, alpha_s: float, add_gain: float,
+                        floor: float = 0.0) -> float:
+    """The signal the mode's demand opposes: the velocity (skyhook) while v² ≥ α² a² or
+    |α a| < ``floor`` (sensor noise, differentiated, must not switch a quiet mode), else
     ``add_gain`` α a (acceleration-driven). ``alpha_s = 0``: always skyhook."""
     scaled = alpha_s * acceleration
-    if velocity * velocity >= scaled * scaled:
+    if velocity * velocity >= scaled * scaled or -floor < scaled < floor:
         return velocity
     return add_gain * scaled
 
@@ -133,6 +135,7 @@ class ComfortLaw:
         self.alpha = tuple(0.0 if f <= 0.0 else 1.0 / (2.0 * math.pi * f)
                            for f in (cc.add_crossover_hz_heave, cc.add_crossover_hz_pitch, cc.add_crossover_hz_roll))
         self.add_gain = cc.add_gain
+        self.floor = (cc.add_floor_heave_m_per_s, cc.add_floor_pitch_rad_per_s, cc.add_floor_roll_rad_per_s)
         self.saturation_aware = cc.saturation_aware
         kt = susp.tire_stiffness_N_per_m
         if cc.anti_roll_bars_in_roll_damping:
@@ -201,9 +204,9 @@ class ComfortLaw:
         c_roll = roll_critical_with_bars(self.roll_rates, arm_y, frame.inertia_xx,
                                          self.gravity_weight_N * h, law.corner_rates)
         alpha, gain, zeta = self.alpha, self.add_gain, self.zeta
-        heave_N = -zeta[0] * c_heave * mixed_sh_add_signal(zdot, acc[0], alpha[0], gain)
-        pitch_Nm = -zeta[1] * c_pitch * mixed_sh_add_signal(pitch_rate, acc[1], alpha[1], gain)
-        roll_Nm = -zeta[2] * c_roll * mixed_sh_add_signal(roll_rate, acc[2], alpha[2], gain)
+        heave_N = -zeta[0] * c_heave * mixed_sh_add_signal(zdot, acc[0], alpha[0], gain, self.floor[0])
+        pitch_Nm = -zeta[1] * c_pitch * mixed_sh_add_signal(pitch_rate, acc[1], alpha[1], gain, self.floor[1])
+        roll_Nm = -zeta[2] * c_roll * mixed_sh_add_signal(roll_rate, acc[2], alpha[2], gain, self.floor[2])
         out.heave_velocity_m_per_s, out.pitch_rate_rad_per_s, out.roll_rate_rad_per_s = zdot, pitch_rate, roll_rate
         out.heave_demand_N, out.pitch_demand_Nm, out.roll_demand_Nm = heave_N, pitch_Nm, roll_Nm
 
