@@ -183,8 +183,10 @@ def test_a_controller_process_joins_a_driving_vehicle(config, tmp_path):
     assert states and states[0][0] >= processes["join"]["started_at_s"]   # nobody spoke before the join
     assert states[0][1] == int(ControllerState.INIT)
     active = [t for t, s in states if s == int(ControllerState.ACTIVE)]
-    # INIT for the warm-up (to a cycle: the first status on the log may be its second cycle)
-    assert active and active[0] - states[0][0] >= HEAVE_WARM_UP_S - 0.015
+    # INIT for about the warm-up. Across processes the log's first status is not the cycle that
+    # took the first sensor set: a new process on a loaded machine may take its first sets in a
+    # burst of late cycles, so this allows ten cycles; the exact warm-up is checked in-process.
+    assert active and active[0] - states[0][0] >= HEAVE_WARM_UP_S - 0.1
 
 
 def test_after_a_gap_safe_lasts_the_warm_up_of_the_restarted_estimates(tmp_path):
