@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Diagnosis of sky-ra against the best fixed setting on iso-smooth 15 km/h (seed 1, nominal):
+# Diagnosis of sky-ra against the best fixed setting on iso-smooth 15 km/h (seed 1, nominal;
+# OUT/<variant>/<controller>), and of some variants on other cases (OUT/<case>/<variant>/...):
 # one `python -m hil run` per variant, resumable, two at a time. Usage (repository root):
 #   PYTHONPATH=$PWD docs/results/diagnose.sh OUT
 # Variants (no product change; plant variants run from a scratch copy of the tree whose
@@ -10,17 +11,28 @@
 #   calibrated    controller map fitted to the plant's dyno (plant_sim damper-dyno ->
 #                 firmware_py calibrate-damper), --config OUT/dyno/damper.toml
 #   zeta-heave    --config docs/results/diagnosis/zeta_heave_{0.5,2}.toml
+#   map-low-speed --config docs/results/diagnosis/map_low_speed.toml (the map at the damper's
+#                 low-speed slope), on the shipped plant and with the fast valve
+#   groundhook    --config docs/results/diagnosis/groundhook_0.5.toml (nf-wheelhop)
 set -euo pipefail
 OUT=$1
 PY=${PY:-python}
 ROOT=$PWD
-CASE=(--track iso-smooth --speed-kmh 15 --vehicle nominal --seed 1)
+case_args() {  # case id -> hil run arguments (seed 1, nominal)
+  case $1 in
+    smooth15) echo "--track iso-smooth --speed-kmh 15" ;;
+    rough10) echo "--track iso-rough --speed-kmh 10" ;;
+    nf-*) echo "--track $1" ;;
+  esac
+}
+export -f case_args
 
 scratch() {    # name sed-script: a copy of the tree with an edited plant damper
   local dir=$OUT/tree-$1
   if [ ! -d "$dir" ]; then
     mkdir -p "$dir"
-    (cd "$ROOT" && git ls-files -z firmware_py plant_sim hil dbc | xargs -0 cp --parents -t "$dir")
+    cp -r "$ROOT/firmware_py" "$ROOT/plant_sim" "$ROOT/hil" "$ROOT/dbc" "$dir"
+    find "$dir" -name __pycache__ -prune -exec rm -rf {} +
     sed -i -e "$2" "$dir/plant_sim/data/damper.toml"
   fi
   echo "$dir"
@@ -38,14 +50,24 @@ if [ ! -f "$OUT/dyno/damper.toml" ]; then
 fi
 
 {
-  echo "fast-valve $T_FAST sky-ra -"
-  echo "calibrated $ROOT sky-ra $OUT/dyno/damper.toml"
-  echo "zeta-heave-0.5 $ROOT sky-ra $ROOT/docs/results/diagnosis/zeta_heave_0.5.toml"
-  echo "zeta-heave-2 $ROOT sky-ra $ROOT/docs/results/diagnosis/zeta_heave_2.toml"
-  for k in sky-ra fixed:0 fixed:0.25 fixed:0.5; do echo "linear-fast $T_LINEAR $k -"; done
+  echo "smooth15 fast-valve $T_FAST sky-ra -"
+  echo "smooth15 calibrated $ROOT sky-ra $OUT/dyno/damper.toml"
+  echo "smooth15 zeta-heave-0.5 $ROOT sky-ra $ROOT/docs/results/diagnosis/zeta_heave_0.5.toml"
+  echo "smooth15 zeta-heave-2 $ROOT sky-ra $ROOT/docs/results/diagnosis/zeta_heave_2.toml"
+  echo "smooth15 map-low-speed $ROOT sky-ra $ROOT/docs/results/diagnosis/map_low_speed.toml"
+  echo "smooth15 fast-valve+map-low-speed $T_FAST sky-ra $ROOT/docs/results/diagnosis/map_low_speed.toml"
+  for k in sky-ra fixed:0 fixed:0.25 fixed:0.5; do echo "smooth15 linear-fast $T_LINEAR $k -"; done
+  # the same levers on the other cases: is the smooth-road fix free elsewhere?
+  echo "rough10 map-low-speed $ROOT sky-ra $ROOT/docs/results/diagnosis/map_low_speed.toml"
+  echo "rough10 fast-valve $T_FAST sky-ra -"
+  echo "nf-heave fast-valve $T_FAST sky-ra -"
+  echo "nf-wheelhop fast-valve $T_FAST sky-ra -"
+  echo "nf-heave zeta-heave-2 $ROOT sky-ra $ROOT/docs/results/diagnosis/zeta_heave_2.toml"
+  echo "nf-wheelhop groundhook-0.5 $ROOT sky-ra $ROOT/docs/results/diagnosis/groundhook_0.5.toml"
 } | xargs -P "${JOBS:-2}" -L 1 bash -c '
-  variant=$0 tree=$1 k=$2 cfg=$3; dir='"$OUT"'/$variant/${k/:/_}
+  cid=$0 variant=$1 tree=$2 k=$3 cfg=$4; dir='"$OUT"'/$variant/${k/:/_}
+  [ "$cid" = smooth15 ] || dir='"$OUT"'/$cid/$variant/${k/:/_}
   [ -f "$dir/metrics.json" ] && exit 0
   mkdir -p "$dir"; c=(); [ "$cfg" != "-" ] && c=(--config "$cfg")
-  cd "$tree" && PYTHONPATH=$tree nice -n 10 '"$PY"' -m hil run --controller "$k" '"${CASE[*]}"' "${c[@]}" \
+  cd "$tree" && PYTHONPATH=$tree nice -n 10 '"$PY"' -m hil run --controller "$k" $(case_args "$cid") --vehicle nominal --seed 1 "${c[@]}" \
     --out "$dir" > "$dir.log" 2>&1 && echo "done $variant $k" || echo "FAILED $variant $k" >&2'

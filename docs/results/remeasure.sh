@@ -4,10 +4,9 @@
 #   PYTHONPATH=$PWD docs/results/remeasure.sh OUT PHASE...
 # PHASE: main-s1 | main-s2 | main-s3 (iso-rough@10 and iso-smooth@15, one seed, nominal and
 # mismatch) | nf-nominal | nf-mismatch (the natural-frequency tracks, seed 1).
-# Fixed sweep (CURRENTS): seed 1 0, 0.25, 0.5, 0.75, 1, 1.5, 2 A; seeds 2 and 3 (the machine's
-# budget) only the seed-1 best current of the case and vehicle and its 0.25 A neighbours (NEAR,
-# "case:vehicle=A,A,A"); the summary flags a best fixed setting at the edge of what was swept.
-# Natural-frequency tracks: sky-ra against 0, 0.5, 1, 1.5, 2 A.
+# Fixed sweep (CURRENTS, the machine's budget: not every 0.25 A step): 0, 0.25, 0.5, 0.75, 1,
+# 1.5, 2 A for every case, seed and vehicle. Natural-frequency tracks: sky-ra against the same
+# sweep (the target there is the controller, sky-ra, no worse than the best fixed setting).
 # Layout: OUT/<vehicle>/seed<N>/<case>/<controller>/metrics.json; then
 #   python docs/results/summarize.py OUT > docs/results/remeasure.md
 set -euo pipefail
@@ -18,8 +17,7 @@ CONTROLLERS="passive sky-cg sky-ra"
 CURRENTS="0 0.25 0.5 0.75 1 1.5 2"
 
 NF_CONTROLLERS="sky-ra"
-NF_CURRENTS="0 0.5 1 1.5 2"
-NEAR=${NEAR:-}
+NF_CURRENTS=$CURRENTS
 
 jobs_for() {   # vehicle seed case track speed(or -) [controllers currents]
   local vehicle=$1 seed=$2 case=$3 track=$4 speed=$5 ks=${6:-$CONTROLLERS} is=${7:-$CURRENTS} k
@@ -30,19 +28,10 @@ jobs_for() {   # vehicle seed case track speed(or -) [controllers currents]
 
 phase() {
   case $1 in
-    main-s1)
+    main-s[123]) local s=${1#main-s}
       for v in nominal mismatch; do
-        jobs_for $v 1 iso-rough@10 iso-rough 10
-        jobs_for $v 1 iso-smooth@15 iso-smooth 15
-      done ;;
-    main-s[23]) local s=${1#main-s} near
-      for v in nominal mismatch; do
-        for c in iso-rough@10:iso-rough:10 iso-smooth@15:iso-smooth:15; do
-          IFS=: read -r case track speed <<< "$c"
-          near=$(tr ' ' '\n' <<< "$NEAR" | sed -n "s/^$case:$v=//p" | tr , ' ')
-          [ -n "$near" ] || { echo "NEAR has no $case:$v (seed 1's best and neighbours)" >&2; exit 2; }
-          jobs_for $v $s "$case" "$track" "$speed" "$CONTROLLERS" "$near"
-        done
+        jobs_for $v $s iso-rough@10 iso-rough 10
+        jobs_for $v $s iso-smooth@15 iso-smooth 15
       done ;;
     nf-nominal|nf-mismatch) local v=${1#nf-}
       for t in nf-heave nf-pitch nf-roll nf-wheelhop; do jobs_for $v 1 $t $t - "$NF_CONTROLLERS" "$NF_CURRENTS"; done ;;

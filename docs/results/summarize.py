@@ -1,8 +1,6 @@
 """Tables of the re-measurement (docs/results/remeasure.sh, diagnose.sh) from the runs' metrics.json.
 
-    python docs/results/summarize.py OUT [--diag DIAG_OUT] [--commit HASH]  > remeasure.md
-    python docs/results/summarize.py --near OUT   (seed 1's best fixed current and its 0.25 A
-                                                   neighbours per case and vehicle, for NEAR)
+    python docs/results/summarize.py OUT [--diag DIAG_OUT]  > remeasure.md
 
 Reads only what the runs wrote; a missing run is a "–" and the mean is over the seeds present.
 """
@@ -19,7 +17,6 @@ CONTROLLERS = ("passive", "sky-cg", "sky-ra")
 NF_METRIC = {"nf-heave": "heave_rms", "nf-pitch": "pitch_rms", "nf-roll": "roll_rms",
              "nf-wheelhop": "dtl_rms_max_kN"}
 LIMIT = 0.90
-STEP_A = 0.25
 
 
 def load(dir_: Path) -> dict[str, dict]:
@@ -133,7 +130,8 @@ def diag_tables(diag: Path, out: Path) -> list[str]:
     lines = ["| variant | sky-ra heave | best fixed (variant's plant) | sky-ra/best |", "|---|---|---|---|"]
     lines.append(f"| as shipped | {fmt(base['sky-ra']['heave_rms'])} | {name}: {fmt(value)} | "
                  f"{fmt(base['sky-ra']['heave_rms'] / value, 3)} |")
-    for variant in ("fast-valve", "calibrated", "zeta-heave-0.5", "zeta-heave-2", "linear-fast"):
+    for variant in ("fast-valve", "calibrated", "zeta-heave-0.5", "zeta-heave-2", "map-low-speed",
+                    "fast-valve+map-low-speed", "linear-fast"):
         runs = load(diag / variant)
         ours = runs.get("sky-ra", {}).get("heave_rms")
         own = best_fixed(runs, "heave_rms")
@@ -144,29 +142,35 @@ def diag_tables(diag: Path, out: Path) -> list[str]:
     return lines
 
 
-def near(out: Path) -> str:
-    words = []
-    for case in MAIN_CASES:
-        for vehicle in VEHICLES:
-            found = best_fixed(load(out / vehicle / "seed1" / case), "heave_rms")
-            if found is None:
+OTHER_DIAG = (("rough10", "iso-rough@10", "heave_rms"), ("nf-heave", "nf-heave", "heave_rms"),
+              ("nf-wheelhop", "nf-wheelhop", "dtl_rms_max_kN"))
+
+
+def diag_other_tables(diag: Path, out: Path) -> list[str]:
+    """The smooth-road levers on other cases, against the shipped runs' best fixed setting."""
+    lines = ["| case | metric | variant | sky-ra | sky-ra as shipped | best fixed | variant/best | shipped/best |",
+             "|---|---|---|---|---|---|---|---|"]
+    for cid, case, metric in OTHER_DIAG:
+        base = load(out / "nominal" / "seed1" / case)
+        found = best_fixed(base, metric)
+        if found is None or not (diag / cid).is_dir():
+            continue
+        shipped = base.get("sky-ra", {}).get(metric)
+        for vdir in sorted(p for p in (diag / cid).iterdir() if p.is_dir()):
+            ours = load(vdir).get("sky-ra", {}).get(metric)
+            if ours is None:
                 continue
-            a = current(found[0])
-            amps = sorted({min(2.0, max(0.0, a + d)) for d in (-STEP_A, 0.0, STEP_A)})
-            words.append(f"{case}:{vehicle}=" + ",".join(f"{x:g}" for x in amps))
-    return " ".join(words)
+            lines.append(f"| {case} | {metric} | {vdir.name} | {fmt(ours)} | {fmt(shipped)} | {found[0]}: {fmt(found[1])} "
+                         f"| {fmt(ours / found[1], 3)} | {fmt(None if shipped is None else shipped / found[1], 3)} |")
+    lines.append("")
+    return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("out", type=Path)
-    parser.add_argument("--near", action="store_true")
     parser.add_argument("--diag", type=Path, default=None)
-    parser.add_argument("--commit", default="")
     args = parser.parse_args()
-    if args.near:
-        print(near(args.out))
-        return
     main_lines, summary = main_tables(args.out)
     lines = ["## Heave RMS [m/s²] against the best fixed setting (target: sky-ra/best ≤ 0.90)", ""]
     lines += ["| case | vehicle | sky-ra/best fixed per seed | mean | target ≤ 0.90 |", "|---|---|---|---|---|"]
@@ -177,7 +181,8 @@ def main() -> None:
                      f"{fmt(s['mean'], 3)} | {verdict} |")
     lines += ["", *main_lines, *sweep_tables(args.out), *nf_tables(args.out)]
     if args.diag is not None:
-        lines += ["## Diagnosis: iso-smooth 15 km/h, seed 1, nominal", "", *diag_tables(args.diag, args.out)]
+        lines += ["## Diagnosis: iso-smooth 15 km/h, seed 1, nominal", "", *diag_tables(args.diag, args.out),
+                  "### The same levers elsewhere (seed 1, nominal)", "", *diag_other_tables(args.diag, args.out)]
     print("\n".join(lines))
 
 
