@@ -349,6 +349,10 @@ def render(state: MonitorState, now_unix: float | None = None):
 # ------------------------------------------------------------------------------------------
 # CLI
 # ------------------------------------------------------------------------------------------
+EXIT_USAGE = 2       # bad arguments or configuration
+EXIT_BUS_ERROR = 3   # the bus cannot be opened
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m firmware_py monitor",
                                      description="Live view of the suspension controller's CAN traffic.")
@@ -360,6 +364,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="listen for --duration seconds, print one snapshot and exit")
     parser.add_argument("--duration", type=float, default=1.0, help="listening time with --once (s)")
     parser.add_argument("--status-file", help="the runner's --status-file: show its frame log's health")
+    parser.add_argument("-v", "--verbose", action="store_true", help="on an error, show the traceback too")
     return parser.parse_args(argv)
 
 
@@ -380,9 +385,21 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     interface = args.interface or config.bus.interface
     channel = args.channel or config.bus.channel
+    if interface not in can.VALID_INTERFACES:
+        print(f"error: unknown CAN interface {interface!r}: give --interface one of "
+              f"{', '.join(sorted(can.VALID_INTERFACES))}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        bus = can.Bus(interface=interface, channel=channel, bitrate=config.bus.bitrate)
+    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+        if args.verbose:
+            raise
+        print(f"error: cannot open CAN bus {interface}:{channel}: {exc}: check --interface and "
+              "--channel (is the interface up?)", file=sys.stderr)
+        return EXIT_BUS_ERROR
     state = MonitorState(title=f"susp-controller monitor — {interface}:{channel}")
     console = Console()
-    with can.Bus(interface=interface, channel=channel, bitrate=config.bus.bitrate) as bus:
+    with bus:
         if args.once:
             _pump(bus, state, time.monotonic() + args.duration)
             state.tick(time.time())

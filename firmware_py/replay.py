@@ -86,6 +86,13 @@ class ReadReport:
     malformed_count: int = 0
     stopped_early: bool = False   # a format python-can cannot resume
     bytes_read: int = 0
+    # BLF objects outside log containers (no frames of their own in python-can's reader)
+    skipped_objects: int = 0
+    skipped_object_types: dict[int, int] = field(default_factory=dict)
+
+    def skip_object(self, obj_type: int) -> None:
+        self.skipped_objects += 1
+        self.skipped_object_types[obj_type] = self.skipped_object_types.get(obj_type, 0) + 1
 
     def add(self, position: str, reason: str, text: str = "") -> None:
         self.malformed_count += 1
@@ -317,6 +324,7 @@ class _ResilientBLF:
                 f.read(obj_size % 4)
                 truncated = len(body) < obj_size - base_size
                 if obj_type != LOG_CONTAINER:
+                    self.report.skip_object(obj_type)
                     if truncated:
                         self.report.add(f"BLF offset {object_start} (after frame {self.frames})",
                                         "truncated object at end of file")
@@ -689,6 +697,9 @@ def summary(result: ReplayResult, in_path: str | os.PathLike, out_path) -> dict:
             "first": [{"position": m.position, "reason": m.reason, "text": m.text}
                       for m in result.read.malformed[:MALFORMED_SHOWN]],
             "backwards_timestamps": result.backwards_timestamps,
+            "blf_objects_skipped": result.read.skipped_objects,
+            "blf_objects_skipped_by_type": {str(k): v for k, v in
+                                            sorted(result.read.skipped_object_types.items())},
         },
         "log_time": {"first_s": result.first_timestamp, "last_s": result.last_timestamp,
                      "duration_s": duration},
@@ -822,10 +833,44 @@ def format_differences(n_out: int, n_ref: int, diffs: list[Difference], out_path
 # ------------------------------------------------------------------------------------------
 # CLI
 # ------------------------------------------------------------------------------------------
+EXIT_OK = 0          # replayed (and, with --compare, identical within tolerance)
+EXIT_DIFFERENT = 1   # --compare found differences
+EXIT_USAGE = 2       # bad arguments or configuration: a missing input, a suffix python-can
+                     # cannot read or write, an optional package the format needs, a damaged file
+EXIT_IO = 3          # the input cannot be read or the output written (permissions, disk, ...)
+
+# Formats whose python-can reader or writer needs a package python-can does not depend on.
+OPTIONAL_FORMAT_PACKAGES = {".mf4": ("asammdf", "python-can[mf4]")}
+
+
+class ReplayUsageError(ValueError):
+    """A bad input the user can fix; its text is the one line to print."""
+
+
+def _check_format(path: Path, role: str, supported) -> None:
+    """Refuses, before anything is read or written, a suffix python-can has no reader or writer
+    for and a format whose optional package is missing."""
+    import importlib.util  # noqa: PLC0415
+
+    kind = _format_suffix(path)
+    known = sorted(set(supported) | {".log"})
+    if kind not in known:
+        raise ReplayUsageError(
+            f"{path}: unknown {role} log format {kind or '(no suffix)'!r}: give the file one of "
+            f"the suffixes {', '.join(known)} (text formats may end in .gz)")
+    needed = OPTIONAL_FORMAT_PACKAGES.get(kind)
+    if needed and importlib.util.find_spec(needed[0]) is None:
+        raise ReplayUsageError(f"{path}: {kind} needs the package {needed[0]}, which is not "
+                               f"installed: pip install '{needed[1]}' (or {needed[0]})")
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m firmware_py replay",
-        description="Replay a recorded CAN log through the controller (log time, 100 Hz cycles).")
+        description="Replay a recorded CAN log through the controller (log time, 100 Hz cycles).",
+        epilog="exit status: 0 ok, 1 --compare found differences, 2 usage or configuration "
+               "(missing input, unknown suffix, missing optional package, damaged file), "
+               "3 I/O error reading the input or writing the output")
     parser.add_argument("input", help="CAN log (candump -L .log, .asc, .blf, ... ; .gz for text)")
     parser.add_argument("-o", "--output", required=True,
                         help="frames the controller sends, format from the extension")
@@ -837,31 +882,64 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--time-tolerance", type=float, default=1e-6,
                         help="allowed timestamp difference for --compare (s, default 1e-6)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="on an error, show the traceback too")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from firmware_py.config import load_config  # noqa: PLC0415
-
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        return _main(args)
+    except ReplayUsageError as exc:
+        if args.verbose:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _main(args: argparse.Namespace) -> int:
+    from firmware_py.config import load_config  # noqa: PLC0415
+    from can.io.logger import MESSAGE_WRITERS  # noqa: PLC0415
+    from can.io.player import MESSAGE_READERS  # noqa: PLC0415
+
     config = load_config(args.config)
     mode = ControlMode.from_cli(args.mode) if args.mode else None
     in_path = Path(args.input)
+    out_path = Path(args.output)
     if not in_path.is_file():
-        print(f"error: {in_path}: no such file", file=sys.stderr)
-        return 2
+        raise ReplayUsageError(f"{in_path}: no such file: give the path of a recorded CAN log")
+    _check_format(in_path, "input", MESSAGE_READERS)
+    _check_format(out_path, "output", MESSAGE_WRITERS)
+    if args.compare:
+        _check_format(Path(args.compare), "reference", MESSAGE_READERS)
+        if not Path(args.compare).is_file():
+            raise ReplayUsageError(f"{args.compare}: no such file: give --compare the path of a "
+                                   "reference output")
     try:
-        result = replay(in_path, args.output, config, mode, progress=sys.stderr.isatty())
-    except (BLFParseError, ValueError, OSError) as exc:
-        # unreadable as a whole (unknown format, broken BLF file header, I/O error)
-        print(f"error: {in_path}: {exc}", file=sys.stderr)
-        return 2
+        result = replay(in_path, out_path, config, mode, progress=sys.stderr.isatty())
+    except BLFParseError as exc:
+        raise ReplayUsageError(f"{in_path}: {exc}: the file is damaged or not a BLF log") from exc
+    except OSError as exc:
+        if args.verbose:
+            raise
+        # exc.filename says which side failed: the input or the output (its directory)
+        where = exc.filename or in_path
+        print(f"error: {where}: {exc.strerror or exc}: check that the input is readable and the "
+              "output's directory writable", file=sys.stderr)
+        return EXIT_IO
+    except ValueError as exc:
+        raise ReplayUsageError(f"{in_path}: {exc}") from exc
     for m in result.read.malformed[:MALFORMED_SHOWN]:
         print(f"warning: {in_path}: {m.position}: {m.reason}"
               + (f": {m.text!r}" if m.text else ""), file=sys.stderr)
     if result.read.malformed_count > MALFORMED_SHOWN:
         print(f"warning: {in_path}: {result.read.malformed_count - MALFORMED_SHOWN} more malformed "
               "records", file=sys.stderr)
+    if result.read.skipped_objects:
+        print(f"warning: {in_path}: {result.read.skipped_objects} BLF object(s) outside log "
+              f"containers skipped (types {_type_counts(result.read.skipped_object_types)})",
+              file=sys.stderr)
     info = summary(result, in_path, args.output)
     if args.json:
         print(json.dumps(info, indent=2))
@@ -872,10 +950,20 @@ def main(argv: list[str] | None = None) -> int:
               f"{info['final']['state']}; {len(info['transitions'])} transitions; "
               f"{perf['frames_per_s'] or 0:.0f} frames/s", file=sys.stderr)
     if args.compare:
-        n_out, n_ref, diffs = compare_logs(args.output, args.compare,
-                                           time_tolerance_s=args.time_tolerance)
+        try:
+            n_out, n_ref, diffs = compare_logs(args.output, args.compare,
+                                               time_tolerance_s=args.time_tolerance)
+        except OSError as exc:
+            if args.verbose:
+                raise
+            print(f"error: {exc.filename or args.compare}: {exc.strerror or exc}", file=sys.stderr)
+            return EXIT_IO
         print(format_differences(n_out, n_ref, diffs, args.output, args.compare),
               file=sys.stderr if args.json else sys.stdout)
         if diffs or n_out != n_ref:
-            return 1
-    return 0
+            return EXIT_DIFFERENT
+    return EXIT_OK
+
+
+def _type_counts(types: dict[int, int]) -> str:
+    return ", ".join(f"{t}: {n}" for t, n in sorted(types.items()))

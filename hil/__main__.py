@@ -148,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.verb == "run":
         from hil.harness import run_closed_loop  # noqa: PLC0415
+        from plant_sim.tracks import TRACKS  # noqa: PLC0415
+        if args.track not in TRACKS:
+            print(f"error: unknown track {args.track!r}: give --track one of {', '.join(TRACKS)} "
+                  "(python -m plant_sim tracks lists them)", file=sys.stderr)
+            return 2
         tap, process_faults = None, []
         if args.join_at is not None and not (args.join_at > 0.0 and args.join_at < float("inf")):
             print(f"error: --join-at {args.join_at:g}: give a simulation time > 0 s", file=sys.stderr)

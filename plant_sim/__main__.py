@@ -98,12 +98,20 @@ def set_receive_buffer(bus, size_bytes: int) -> None:
             continue
 
 
+class BusUnavailable(RuntimeError):
+    """The bus cannot be opened as given (exit 3, one line)."""
+
+
 def _open_bus(args, receive_buffer_bytes: int):
     import can  # noqa: PLC0415
     kwargs = {"interface": args.interface, "channel": args.channel}
     if args.interface == "udp_multicast":
         kwargs["receive_own_messages"] = False
-    bus = can.Bus(**kwargs)
+    try:
+        bus = can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusUnavailable(f"cannot open CAN bus {args.interface}:{args.channel}: {exc}: "
+                             "check --interface and --channel (is the interface up?)") from exc
     set_receive_buffer(bus, receive_buffer_bytes)
     return bus
 
@@ -278,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except BusUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":
