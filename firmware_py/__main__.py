@@ -5,6 +5,7 @@ import importlib
 import sys
 
 from firmware_py.config import ConfigError
+from firmware_py.extras import report_missing_extra, version_line
 
 VERBS = {
     "run": ("firmware_py.runner", "run the controller on a CAN bus (100 Hz)"),
@@ -18,7 +19,7 @@ VERBS = {
 
 
 def usage() -> str:
-    lines = ["usage: python -m firmware_py VERB [options]", "", "verbs:"]
+    lines = ["usage: python -m firmware_py [--version] VERB [options]", "", "verbs:"]
     lines += [f"  {verb:<16} {text}" for verb, (_, text) in VERBS.items()]
     return "\n".join(lines)
 
@@ -28,13 +29,18 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())
         return 0 if argv else 2
+    if argv[0] == "--version":
+        print(version_line("susp-controller"))
+        return 0
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         print(f"error: unknown verb {verb!r}\n{usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(VERBS[verb][0])
     try:
+        module = importlib.import_module(VERBS[verb][0])
         return int(module.main(rest) or 0)
+    except ImportError as exc:
+        return report_missing_extra(f"'{verb}'", exc)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

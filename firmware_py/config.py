@@ -430,3 +430,58 @@ def _check_geometry_matches_vehicle(cfg: Config) -> None:
         if abs(tc[2] + v.cg_height_m) > _GEOMETRY_VEHICLE_TOLERANCE_M:
             raise ConfigError(f"geometry.{axle_name}.TC", list(tc),
                               f"TC z must equal -vehicle.cg_height_m = {-v.cg_height_m} m")
+
+
+# --------------------------------------------------------------------------------------------
+# JSON Schema (``python -m firmware_py config --schema``), generated from the same field specs
+# that validate a loaded file, so an editor's check and the controller's check cannot drift.
+# --------------------------------------------------------------------------------------------
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+
+
+def _json_type(tp: Any, meta: Mapping, default: Any) -> dict:
+    if dataclasses.is_dataclass(tp):
+        return _section_schema(tp, default if isinstance(default, Mapping) else {})
+    out: dict[str, Any] = {}
+    if typing.get_origin(tp) is tuple:
+        out["type"] = "array"
+        out["items"] = _json_type(typing.get_args(tp)[0], meta, None)
+        if meta.get("length") is not None:
+            out["minItems"] = out["maxItems"] = meta["length"]
+    elif tp is bool:
+        out["type"] = "boolean"
+    elif tp is int or tp is float:
+        out["type"] = "integer" if tp is int else "number"
+        if meta.get("lo") is not None:
+            out["minimum"] = meta["lo"]
+        if meta.get("hi") is not None:
+            out["maximum"] = meta["hi"]
+    elif tp is str:
+        out["type"] = "string"
+        if meta.get("choices"):
+            out["enum"] = list(meta["choices"])
+    else:
+        raise TypeError(f"unsupported schema type: {tp}")  # a programming error, not input
+    if meta.get("doc"):
+        out["description"] = meta["doc"]
+    if default is not None:
+        out["default"] = default
+    return out
+
+
+def _section_schema(cls: type, defaults: Mapping) -> dict:
+    hints = _type_hints(cls)
+    properties = {f.name: _json_type(hints[f.name], f.metadata, defaults.get(f.name))
+                  for f in dataclasses.fields(cls) if f.init}
+    # a user's file is merged over the shipped defaults: every key is optional, none is unknown
+    return {"type": "object", "properties": properties, "additionalProperties": False}
+
+
+def json_schema() -> dict:
+    """The JSON Schema of a configuration file (every section, limits, choices, shipped defaults)."""
+    defaults = _default_tables()
+    sections = {name: _section_schema(cls, defaults.get(name, {}))
+                for name, cls in _section_types().items()}
+    return {"$schema": JSON_SCHEMA_DIALECT, "title": "susp-controller configuration",
+            "description": "TOML merged over the shipped defaults (firmware_py/data/default_config.toml)",
+            "type": "object", "properties": sections, "additionalProperties": False}

@@ -536,7 +536,10 @@ class ReplayResult:
 def _progress_bar(path: Path, enabled: bool):
     if not enabled:
         return None
-    from tqdm import tqdm  # noqa: PLC0415 - only for terminals
+    try:
+        from tqdm import tqdm  # noqa: PLC0415 - only for terminals
+    except ImportError:        # tqdm comes with the [sim] extra; a base install replays without a bar
+        return None
 
     total = path.stat().st_size if path.suffix.lower() != ".gz" else None
     return tqdm(total=total, unit="B", unit_scale=True, desc=f"replay {path.name}",

@@ -7,7 +7,18 @@ has this package installed, the CAN log path, ``WatchdogSec``, ``LimitRTPRIO`` (
 socketcan, a dependency on the CAN network device. The service always rotates its log
 (``--log-rotate-bytes`` when the configuration sets no rotation) and locks its memory
 (``--lock-memory`` with ``LimitMEMLOCK=infinity``), and keeps its health in
-``/run/susp-controller/status.json`` (``monitor --status-file``). ``install`` writes the unit into a unit
+``/run/susp-controller/status.json`` (``monitor --status-file``).
+
+Real-time defaults of the service: when the configuration asks for no priority
+(``runtime.realtime_priority = 0``) the unit still runs the controller under SCHED_FIFO
+``SERVICE_REALTIME_PRIORITY`` (49: just below the threaded interrupt handlers, FIFO 50 on a
+PREEMPT_RT kernel, that deliver the CAN frames the loop waits for), set by systemd
+(``CPUSchedulingPolicy=fifo``); when it pins no core (``runtime.cpu_affinity = []``) the unit
+pins it to the last CPU of the machine that renders the unit (render on the target), away from
+core 0 and its housekeeping. Values in the configuration win over these defaults.
+
+A service on a ``virtual`` or ``udp_multicast`` bus talks to no vehicle: ``install`` refuses it
+(exit 2, naming ``[bus]``), ``print`` warns. ``install`` writes the unit into a unit
 directory (keeping the previous one as ``<unit>.previous`` for a roll-back); enabling and starting
 stay explicit ``systemctl`` steps, printed at the end.
 """
@@ -37,6 +48,10 @@ DEFAULT_WATCHDOG_S = 1.0
 # (logging.rotate_max_bytes = 0), the unit rotates at 64 MiB. With rotate_count files kept
 # (default 10, gzip ~5:1 on candump text) the log directory stays below ~200 MiB.
 DEFAULT_SERVICE_ROTATE_BYTES = 64 << 20
+# SCHED_FIFO priority of the service when runtime.realtime_priority is 0 (see the docstring)
+SERVICE_REALTIME_PRIORITY = 49
+# buses that reach no vehicle: a service on them is a configuration mistake
+NON_VEHICLE_INTERFACES = ("virtual", "udp_multicast")
 PLACEHOLDER = re.compile(r"@[A-Z_]+@")
 
 
@@ -56,10 +71,45 @@ def _device_unit(channel: str) -> str:
     return f"sys-subsystem-net-devices-{escaped}.device"
 
 
+def default_service_cpu() -> int:
+    """The core the service is pinned to when the configuration pins none: the last usable CPU."""
+    return max(os.sched_getaffinity(0))
+
+
+def bus_warning(config) -> str | None:
+    """Why the configured bus cannot serve a vehicle, or None when it can."""
+    bus = config.bus
+    if bus.interface not in NON_VEHICLE_INTERFACES:
+        return None
+    return (f"[bus] interface = {bus.interface!r} (channel {bus.channel!r}) reaches no vehicle: "
+            f"set [bus] interface = \"socketcan\" and channel = \"can0\" (or your adapter) in the configuration")
+
+
+def _realtime_lines(config, service_cpu: int | None) -> tuple[str, str]:
+    """(LimitRTPRIO value and scheduling lines, CPUAffinity line) for the unit."""
+    priority = config.runtime.realtime_priority
+    if priority > 0:
+        rt = (f"LimitRTPRIO={priority}\n# runtime.realtime_priority = {priority}: the runner asks for "
+              f"SCHED_FIFO {priority} itself")
+    else:
+        priority = SERVICE_REALTIME_PRIORITY
+        rt = (f"LimitRTPRIO={priority}\n# runtime.realtime_priority = 0: the service default, "
+              f"SCHED_FIFO {priority}, set by systemd\nCPUSchedulingPolicy=fifo\n"
+              f"CPUSchedulingPriority={priority}")
+    cpus = config.runtime.cpu_affinity
+    if cpus:
+        cpu_line = f"CPUAffinity={' '.join(str(c) for c in cpus)}"
+    else:
+        core = default_service_cpu() if service_cpu is None else service_cpu
+        cpu_line = (f"# runtime.cpu_affinity = []: the service default, the last CPU of this machine\n"
+                    f"CPUAffinity={core}")
+    return rt, cpu_line
+
+
 def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.PathLike = DEFAULT_LOG_PATH,
                 python: str | None = None, watchdog_s: float = DEFAULT_WATCHDOG_S,
                 user: str | None = None, listen_only: bool = False,
-                extra_args: Sequence[str] = ()) -> str:
+                extra_args: Sequence[str] = (), service_cpu: int | None = None) -> str:
     """The unit text for ``config`` (a validated ``Config``) loaded from ``config_path``."""
     if watchdog_s < 20 * config.runtime.period_s:
         raise ConfigError("--watchdog-sec", watchdog_s,
@@ -70,9 +120,7 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
         bus_lines = f"After={device}\nBindsTo={device}"
     else:
         bus_lines = f"# bus {bus.interface}:{bus.channel} has no device unit to wait for"
-    cpus = config.runtime.cpu_affinity
-    cpu_line = (f"CPUAffinity={' '.join(str(c) for c in cpus)}" if cpus
-                else "# CPUAffinity not set: runtime.cpu_affinity is empty (no pinning)")
+    realtime_lines, cpu_line = _realtime_lines(config, service_cpu)
     user_lines = (f"User={user}" if user else
                   "# No fixed account: a transient system user owns the log directory\nDynamicUser=yes")
     args = list(extra_args) + (["--listen-only"] if listen_only else [])
@@ -88,7 +136,7 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
         "LOG": _systemd_quote(str(Path(log_path).absolute())),
         "EXTRA_ARGS": "".join(" " + _systemd_quote(a) for a in args),
         "WATCHDOG_SEC": f"{watchdog_s:g}s",
-        "RTPRIO": str(config.runtime.realtime_priority),
+        "REALTIME_LINES": realtime_lines,
         "CPU_AFFINITY_LINE": cpu_line,
         "USER_LINES": user_lines,
     }
@@ -144,6 +192,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"# note: {config_path} does not exist; rendered from the shipped defaults",
               file=sys.stderr)
         config = load_config(None)
+    warning = bus_warning(config)
+    if warning is not None and args.action == "install":
+        print(f"error: install refuses a service that drives no vehicle: {warning}", file=sys.stderr)
+        return 2
+    if warning is not None:
+        print(f"# warning: {warning}", file=sys.stderr)
     text = render_unit(config, config_path=config_path, log_path=args.log, python=args.python,
                        watchdog_s=args.watchdog_sec, user=args.user, listen_only=args.listen_only)
     if args.action == "print":

@@ -128,6 +128,17 @@ def _delegate(verb: str, argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from firmware_py.extras import report_missing_extra, version_line  # noqa: PLC0415
+    if argv[:1] == ["--version"]:
+        print(version_line("susp-hil"))
+        return 0
+    try:
+        return _dispatch(argv)
+    except ImportError as exc:     # the plant and the harness need the [sim] extra
+        return report_missing_extra(f"'hil {argv[0]}'" if argv else "'hil'", exc)
+
+
+def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] in DELEGATED:
         return _delegate(argv[0], argv[1:])
     parser = build_parser()

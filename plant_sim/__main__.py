@@ -278,11 +278,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    from firmware_py.extras import report_missing_extra, version_line  # noqa: PLC0415
+    if argv[:1] == ["--version"]:
+        print(version_line("susp-plant"))
+        return 0
     args = build_parser().parse_args(argv)
     handlers = {"tracks": _cmd_tracks, "modes": _cmd_modes, "calibrate": _cmd_calibrate, "run": _cmd_run,
                 "damper-dyno": _cmd_damper_dyno}
     try:
         return handlers[args.verb](args)
+    except ImportError as exc:     # the plant's integrator needs the [sim] extra
+        return report_missing_extra(f"'plant_sim {args.verb}'", exc)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

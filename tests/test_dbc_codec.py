@@ -4,8 +4,11 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import cantools
 import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
+
+from dbc import dbc_path
 
 from firmware_py.codec import (COUNTER_MODULO, E2EReceiver, E2EStatus, FrameDecoder, FrameEncoder,
                                load_database, received_frame_ids, sent_frame_ids)
@@ -30,6 +33,19 @@ def _number(text: str) -> float:
     return float(text.replace("−", "-").replace("±", "").strip())
 
 
+def ascii_unit(unit: str) -> str:
+    """The matrix's unit as the DBC spells it: DBC files are 8-bit text read as ASCII or cp1252
+    depending on the tool, so the DBC writes exponents in ASCII (m/s^2 for m/s²)."""
+    return unit.replace("²", "^2").replace("³", "^3")
+
+
+def test_dbc_is_ascii():
+    raw = dbc_path().read_bytes()
+    assert raw.isascii(), sorted({chr(b) for b in raw if b > 127})
+    units = {sig.unit for msg in cantools.database.load_file(dbc_path()).messages for sig in msg.signals}
+    assert "m/s^2" in units
+
+
 def parse_matrix(text: str) -> dict[int, dict]:
     """{frame_id: {name, sender, cycle_ms, signals: {name: row}}} from the two frame tables."""
     frames: dict[int, dict] = {}
@@ -49,7 +65,7 @@ def parse_matrix(text: str) -> dict[int, dict]:
         lengths = [int(n) for n in length.split(",")]
         for i, sig in enumerate(names):
             current["signals"][sig] = {"bit": bits[i], "len": lengths[i], "type": typ,
-                                       "factor": float(factor), "unit": unit,
+                                       "factor": float(factor), "unit": ascii_unit(unit),
                                        "range": rng if len(names) == 1 else ""}
     return frames
 

@@ -7,6 +7,7 @@ import io
 import json
 import shlex
 import math
+import os
 import socket
 import uuid
 from pathlib import Path
@@ -404,6 +405,42 @@ def test_unit_carries_the_service_contract(tmp_path):
     with pytest.raises(ConfigError):                   # no unit pointing to nothing
         service.main(["install", "--config", str(tmp_path / "missing.toml"),
                       "--unit-dir", str(tmp_path / "other")])
+
+
+@pytest.mark.parametrize("interface", service.NON_VEHICLE_INTERFACES)
+def test_install_refuses_a_bus_that_reaches_no_vehicle_and_print_warns(tmp_path, capsys, interface):
+    user = tmp_path / "bench.toml"
+    user.write_text(f'[bus]\ninterface = "{interface}"\nchannel = "vcan0"\n')
+    unit_dir = tmp_path / "units"
+    assert service.main(["install", "--config", str(user), "--unit-dir", str(unit_dir)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "[bus]" in err and interface in err
+    assert not unit_dir.exists()                       # nothing written
+    assert service.main(["print", "--config", str(user)]) == 0
+    captured = capsys.readouterr()
+    assert "warning" in captured.err and "[bus]" in captured.err
+    assert captured.out.startswith("# systemd unit")   # the unit still prints, for inspection
+
+
+def test_service_defaults_to_a_real_time_priority_and_a_pinned_core(tmp_path):
+    user = tmp_path / "vehicle.toml"
+    user.write_text('[bus]\ninterface = "socketcan"\nchannel = "can0"\n')
+    cfg = load_config(user)
+    assert cfg.runtime.realtime_priority == 0 and cfg.runtime.cpu_affinity == ()
+    lines = set(service.render_unit(cfg, config_path=user, service_cpu=3).splitlines())
+    priority = service.SERVICE_REALTIME_PRIORITY
+    assert 0 < priority < 99
+    for expected in ("CPUSchedulingPolicy=fifo", f"CPUSchedulingPriority={priority}",
+                     f"LimitRTPRIO={priority}", "CPUAffinity=3"):
+        assert expected in lines, expected
+    # the default core is one this process may run on
+    assert service.default_service_cpu() in os.sched_getaffinity(0)
+    # the configuration's own values win, and the runner (not systemd) sets the priority then
+    own = tmp_path / "own.toml"
+    own.write_text(user.read_text() + "[runtime]\nrealtime_priority = 70\ncpu_affinity = [1]\n")
+    lines = set(service.render_unit(load_config(own), config_path=own, service_cpu=3).splitlines())
+    assert "LimitRTPRIO=70" in lines and "CPUAffinity=1" in lines
+    assert not any(line.startswith("CPUSchedulingPolicy=") for line in lines)
 
 
 # ------------------------------------------------------------------------------------------
