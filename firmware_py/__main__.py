@@ -19,8 +19,9 @@ VERBS = {
 
 
 def usage() -> str:
-    lines = ["usage: python -m firmware_py [--version] VERB [options]", "", "verbs:"]
+    lines = ["usage: python -m firmware_py VERB [options]", "", "verbs:"]
     lines += [f"  {verb:<16} {text}" for verb, (_, text) in VERBS.items()]
+    lines += ["", f"  {'--version':<16} print the version and exit"]
     return "\n".join(lines)
 
 

@@ -152,8 +152,9 @@ def test_service_print_without_a_config_file_renders_the_defaults_with_a_note(tm
     assert "@" not in unit.replace("multi-user.target", "")  # every placeholder filled
     assert f"--config {missing.absolute()}" in unit
     assert f"ExecStart={sys.executable} -m firmware_py run" in unit
-    assert "WatchdogSec=1s" in unit and "LimitRTPRIO=0" in unit
-    assert "DynamicUser=yes" in unit and "# CPUAffinity not set" in unit
+    assert "# warning: [bus] interface = 'virtual'" in captured.err   # the defaults drive no vehicle
+    assert "WatchdogSec=1s" in unit and f"LimitRTPRIO={service.SERVICE_REALTIME_PRIORITY}" in unit
+    assert "DynamicUser=yes" in unit and "\nCPUAffinity=" in unit
     assert "# bus virtual:vcan0 has no device unit" in unit
 
 
