@@ -188,15 +188,28 @@ def resolve_run(track: str, speed_kmh: float | None, duration_s: float | None, s
     return track_obj, speed, duration
 
 
-def metrics_window(drive, duration_on_track_s: float, settle_s: float) -> dict:
+def metrics_window(drive, duration_on_track_s: float, settle_s: float, *, ramp_is_flat: bool = False) -> dict:
     """What the metrics score: from both axles past the ramp plus ``settle_s`` to the end of the
-    run; a run too short for that scores the second half of its time on the track, and says so."""
+    run; a run too short for that scores the second half of its time on the track, and says so.
+
+    ``ramp_is_flat``: the track is flat over its ramp (a single obstacle after a flat approach),
+    so the ramp disturbs nothing and the vehicle only has to settle from the drive-off: the window
+    then opens ``settle_s`` after the acceleration ends, before the obstacle, which is what such
+    a track is for."""
     end = drive.track_reached_s + duration_on_track_s
-    start = drive.on_track_s + settle_s
-    reason = (f"after the vehicle reaches the track and settles: at rest on flat ground from t = 0, "
-              f"driving off at {drive.standstill_s:g} s, front axle "
-              f"on the track at {drive.track_reached_s:.3f} s, both axles past the {drive.ramp_m:g} m ramp "
-              f"at {drive.on_track_s:.3f} s, then {settle_s:g} s of settling")
+    if ramp_is_flat:
+        start = drive.standstill_s + drive.accelerating_s + settle_s
+        reason = (f"after the vehicle has driven off and settled on flat ground: at rest from t = 0, "
+                  f"driving off at {drive.standstill_s:g} s, at speed from "
+                  f"{drive.standstill_s + drive.accelerating_s:.3f} s, then {settle_s:g} s of settling "
+                  f"(the track is flat over its {drive.ramp_m:g} m ramp; front axle on the track at "
+                  f"{drive.track_reached_s:.3f} s)")
+    else:
+        start = drive.on_track_s + settle_s
+        reason = (f"after the vehicle reaches the track and settles: at rest on flat ground from t = 0, "
+                  f"driving off at {drive.standstill_s:g} s, front axle "
+                  f"on the track at {drive.track_reached_s:.3f} s, both axles past the {drive.ramp_m:g} m ramp "
+                  f"at {drive.on_track_s:.3f} s, then {settle_s:g} s of settling")
     if start > end - 0.5 * duration_on_track_s:
         start = drive.track_reached_s + 0.5 * duration_on_track_s
         reason = (f"shortened (the run ends before the vehicle is on the track and settled): the second "
@@ -204,6 +217,13 @@ def metrics_window(drive, duration_on_track_s: float, settle_s: float) -> dict:
                   f"{drive.track_reached_s:.3f} s")
     return {"start_s": start, "end_s": end, "reason": reason, "track_reached_s": drive.track_reached_s,
             "on_track_s": drive.on_track_s, "settle_s": settle_s}
+
+
+def track_is_flat_over(track_obj, length_m: float) -> bool:
+    """Both tracks of the road exactly flat over its first ``length_m``: sampled at 1 cm."""
+    x = np.linspace(0.0, length_m, max(2, int(round(length_m / 0.01)) + 1))
+    left, right = track_obj.road_profile(x)
+    return not (np.any(left != 0.0) or np.any(right != 0.0))
 
 
 def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None = None,
@@ -233,7 +253,8 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     vehicle_params = load_vehicle(vehicle)
     drive = drive_profile(vehicle_params, speed, start_at_rest)
     settle = DEFAULT_SETTLE_S if settle_s is None else float(settle_s)
-    window = metrics_window(drive, on_track, settle)
+    window = metrics_window(drive, on_track, settle,
+                            ramp_is_flat=track_is_flat_over(track_obj, drive.ramp_m))
     # whole control periods, so that every pacing (virtual, lockstep processes) runs the same cycles
     period = float(config.runtime.period_s)
     duration = round(window["end_s"] / period) * period

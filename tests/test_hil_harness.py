@@ -147,3 +147,31 @@ def test_a_long_enough_run_scores_from_on_the_track_plus_settling(config, tmp_pa
     w = metrics["window"]
     assert w["start_s"] == pytest.approx(w["on_track_s"] + metrics["settle_s"], abs=0.003)
     assert "after the vehicle reaches the track and settles" in w["reason"]
+
+
+def test_a_single_obstacle_after_a_flat_approach_is_inside_the_window(config, tmp_path):
+    # bump-sym: flat for 10 m, then the bump. The flat ramp disturbs nothing, so the window opens
+    # after the drive-off has settled and the bump (front and rear axle) is scored.
+    from plant_sim.params import load_vehicle
+    from plant_sim.vehicle import drive_profile
+    from hil.harness import resolve_run
+    metrics = run_closed_loop(config, "passive", "bump-sym", None, None, seed=1, out_dir=tmp_path,
+                              write_report=False)
+    w = metrics["window"]
+    _, speed, _ = resolve_run("bump-sym", None, None, 1)
+    drive = drive_profile(load_vehicle("nominal"), speed)
+    bump_front_s = drive.time_at(10.0)
+    bump_rear_s = drive.time_at(10.0 + 0.75 + drive.wheelbase_m)
+    assert w["start_s"] < bump_front_s and bump_rear_s < w["end_s"]
+    assert w["start_s"] >= drive.standstill_s + drive.accelerating_s + metrics["settle_s"] - 1e-9
+    assert "flat" in w["reason"]
+    # the bump is what the heave figure measures: far above the flat-road level (0 on flat ground)
+    assert metrics["heave_rms"] > 0.1
+
+
+def test_a_rough_track_is_not_flat_over_its_ramp():
+    from hil.harness import resolve_run, track_is_flat_over
+    rough, _, _ = resolve_run("iso-rough", None, None, 1)
+    bump, _, _ = resolve_run("bump-sym", None, None, 1)
+    assert not track_is_flat_over(rough, 8.0) and track_is_flat_over(bump, 8.0)
+    assert not track_is_flat_over(bump, 10.5)
