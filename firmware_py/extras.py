@@ -6,6 +6,7 @@ need an extra. A verb that reaches for a missing one ends with exit 2 and a line
 ``pip install`` that fixes it, never an ImportError traceback."""
 from __future__ import annotations
 
+import importlib
 import sys
 
 import firmware_py
@@ -45,3 +46,17 @@ def report_missing_extra(what: str, exc: ImportError) -> int:
 
 def version_line(prog: str) -> str:
     return f"{prog} {firmware_py.__version__}"
+
+
+def plant_main() -> int:
+    """``susp-plant``: ``python -m plant_sim``, whose package needs the [sim] extra on import;
+    ``--version`` and the missing-extra line work without it."""
+    argv = sys.argv[1:]
+    if argv[:1] == ["--version"]:
+        print(version_line("susp-plant"))
+        return 0
+    try:
+        module = importlib.import_module("plant_sim.__main__")
+    except ImportError as exc:
+        return report_missing_extra("'susp-plant'", exc)
+    return int(module.main(argv) or 0)

@@ -67,7 +67,7 @@ def test_version_flag_matches_the_package_and_its_metadata():
 def test_console_scripts_point_at_the_module_entry_points():
     scripts = PYPROJECT["project"]["scripts"]
     assert scripts == {"susp-controller": "firmware_py.__main__:main", "susp-hil": "hil.__main__:main",
-                       "susp-plant": "plant_sim.__main__:main"}
+                       "susp-plant": "firmware_py.extras:plant_main"}
     for target in scripts.values():
         module, func = target.split(":")
         assert callable(getattr(importlib.import_module(module), func))
@@ -115,3 +115,26 @@ def test_a_verb_whose_extra_is_missing_exits_2_without_a_traceback(tmp_path):
                          text=True, env=env, timeout=60)
     assert out.returncode == 2
     assert out.stderr == "error: 'monitor' needs the [monitor] extra: pip install 'susp-controller[monitor]'\n"
+
+
+def test_plant_script_without_the_sim_extra_is_one_line(tmp_path, monkeypatch, capsys):
+    blocked = {name: None for name in ("scipy", "numba")}   # None in sys.modules: import fails
+    for name in [m for m in sys.modules if m == "plant_sim" or m.startswith("plant_sim.")]:
+        monkeypatch.delitem(sys.modules, name)
+    for name, value in blocked.items():
+        monkeypatch.setitem(sys.modules, name, value)
+    monkeypatch.setattr(sys, "argv", ["susp-plant", "tracks"])
+    assert extras.plant_main() == 2
+    assert "needs the [sim] extra: pip install 'susp-controller[sim]'" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["susp-plant", "--version"])
+    assert extras.plant_main() == 0
+    assert capsys.readouterr().out == f"susp-plant {firmware_py.__version__}\n"
+
+
+def test_output_into_a_closed_pipe_ends_quietly():
+    proc = subprocess.Popen([sys.executable, "-m", "firmware_py", "config", "--schema"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=_env())
+    proc.stdout.close()                                # `| head` that has read enough
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0
+    assert "Traceback" not in err
