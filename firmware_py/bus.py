@@ -64,6 +64,30 @@ def resolve_bus_spec(config, interface: str | None = None, channel: str | None =
                    {"bitrate": bus_cfg.bitrate})
 
 
+STANDARD_ID_MASK = 0x7FF
+
+
+def receive_filters(frame_ids) -> list[dict]:
+    """python-can acceptance filters that pass exactly these standard data-frame IDs.
+
+    Given to ``can.Bus`` as ``can_filters``: socketcan installs them in the kernel
+    (CAN_RAW_FILTER), so unrelated frames of a busy vehicle bus never reach Python; adapters
+    with hardware filters apply them there; python-can filters in software on the rest
+    (virtual, udp_multicast). Error frames do not pass through socketcan's ID filters (they have
+    their own error mask), so bus-error supervision sees them on socketcan.
+    """
+    return [{"can_id": frame_id, "can_mask": STANDARD_ID_MASK, "extended": False}
+            for frame_id in sorted(frame_ids)]
+
+
+def with_receive_filters(spec: BusSpec, filters: list[dict] | None) -> BusSpec:
+    """The same bus with ``can_filters`` (None: every frame, python-can's default)."""
+    kwargs = {k: v for k, v in spec.kwargs.items() if k != "can_filters"}
+    if filters is not None:
+        kwargs["can_filters"] = filters
+    return BusSpec(spec.interface, spec.channel, spec.source, kwargs)
+
+
 def open_bus(spec: BusSpec, **kwargs) -> can.BusABC:
     """Opens the bus or raises BusOpenError with one readable line."""
     options = dict(spec.kwargs)

@@ -27,7 +27,8 @@ import time
 import can
 
 from firmware_py import canlog
-from firmware_py.bus import BusOpenError, set_receive_buffer
+from firmware_py.bus import BusOpenError, receive_filters, set_receive_buffer, with_receive_filters
+from firmware_py.codec import load_database, received_frame_ids
 from firmware_py.scheduler import leave_stop_signals_to_main_thread, set_thread_scheduling
 
 log = logging.getLogger("firmware_py.bus_session")
@@ -168,7 +169,8 @@ class BusSession:
     """
 
     def __init__(self, spec, config, receiver: ReceiveQueue, *, bus_factory, log_path=None,
-                 listen_only: bool = False, log_factory=canlog.open_can_log, receive_priority: int = 0):
+                 listen_only: bool = False, log_factory=canlog.open_can_log, receive_priority: int = 0,
+                 log_all: bool = False):
         self.spec = spec
         self.config = config
         self.receiver = receiver
@@ -177,6 +179,7 @@ class BusSession:
         self.listen_only = listen_only
         self.log_factory = log_factory
         self.receive_priority = receive_priority
+        self.log_all = log_all
         self.bus: can.BusABC | None = None
         self.frame_log: canlog.BackgroundLog | None = None
         self.shadow_log: canlog.BackgroundLog | None = None
@@ -191,7 +194,12 @@ class BusSession:
 
     # -- opening ---------------------------------------------------------------------------------
     def open(self) -> None:
-        """Bus and frame logs; a bus or log that cannot be opened is a BusOpenError."""
+        """Bus and frame logs; a bus or log that cannot be opened is a BusOpenError.
+
+        The bus passes only the frames the controller receives (acceptance filters from the
+        DBC, in the kernel on socketcan), unless ``log_all``: then every frame on the bus
+        reaches the frame log and the controller ignores the unrelated ones itself."""
+        self.spec = with_receive_filters(self.spec, self.receive_filters())
         self.bus = self.bus_factory(self.spec)
         self.receive_buffer_bytes, _ = set_receive_buffer(self.bus, self.config.bus.receive_buffer_bytes)
         log.info("bus %s open%s", self.spec.describe(),
@@ -206,6 +214,10 @@ class BusSession:
                                                            name="shadow log")
             except (OSError, ValueError) as exc:
                 raise BusOpenError(f"cannot write frame log {self.log_path}: {exc}") from None
+
+    def receive_filters(self) -> list[dict] | None:
+        """``can_filters`` for the bus: the DBC's received frame IDs, None with ``log_all``."""
+        return None if self.log_all else receive_filters(received_frame_ids(load_database()))
 
     def start_receiving(self) -> None:
         self.reader = ReceiveThread(self.bus, self.receiver, self.frame_log, priority=self.receive_priority)

@@ -2,7 +2,7 @@
 
     python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
         [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|sensor|frame|lockstep] [--duration S]
-        [--log FILE] [--log-rotate-bytes N] [--listen-only] [--scenario demo] [--lock-memory]
+        [--log FILE] [--log-all] [--log-rotate-bytes N] [--listen-only] [--scenario demo] [--lock-memory]
         [--status-file PATH]
 
 - ``--trigger clock`` (default): real-time rate keeper; frames are stamped with the monotonic
@@ -23,6 +23,9 @@
 - ``--listen-only`` (shadow mode): everything is received and computed, nothing is sent; the
   would-be frames go to the shadow log ``<log>.shadow<ext>`` next to ``--log`` (same format,
   ``canlog.shadow_log_path``), and a summary to the log once per second (each frame at DEBUG).
+- Acceptance filters: the bus passes only the frames the controller receives (the DBC's
+  received IDs, ``can_filters``; socketcan applies them in the kernel). ``--log-all`` opens the
+  bus without filters, so ``--log`` records every frame on the bus (shadow mode on a vehicle).
 - ``--log FILE``: every received frame and every sent frame (buses do not echo own frames), in
   the format ``can.Logger`` picks from the extension (.log candump, .asc, .blf, ...), through
   ``canlog.open_can_log`` (rotation by ``logging.rotate_max_bytes`` or ``--log-rotate-bytes``,
@@ -335,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after S seconds (default: run until a signal)")
     p.add_argument("--log", help="frame log; format by extension (.log candump, .asc, .blf)")
     p.add_argument("--listen-only", action="store_true", help="shadow mode: compute, never send")
+    p.add_argument("--log-all", action="store_true",
+                   help="no acceptance filters: --log records every frame on the bus, not only the "
+                        "frames the controller receives (for shadow mode on a vehicle bus)")
     p.add_argument("--scenario", choices=SCENARIOS, help="built-in sensor scenario on the same channel")
     p.add_argument("--log-rotate-bytes", type=int, metavar="N",
                    help="rotate the frame log at N bytes (overrides logging.rotate_max_bytes)")
@@ -371,7 +377,8 @@ class Runner:
         self.session = BusSession(None, config, None, bus_factory=bus_factory,
                                   log_path=getattr(args, "log", None),
                                   listen_only=getattr(args, "listen_only", False), log_factory=log_factory,
-                                  receive_priority=receive_priority(config.runtime.realtime_priority))
+                                  receive_priority=receive_priority(config.runtime.realtime_priority),
+                                  log_all=getattr(args, "log_all", False))
         self.notifier: sdnotify.SdNotifier | None = None
         self.status_file: sdnotify.StatusFile | None = None
         self.ended = False

@@ -47,8 +47,9 @@ def test_frame_trigger_run_logs_what_it_sends_and_reports_foreign_frames(tmp_pat
     sender = threading.Thread(target=foreign_node, daemon=True)
     sender.start()
     try:
+        # --log-all: without it the bus's acceptance filters keep 0x7AB away from the controller
         code = runner.main(["--interface", "virtual", "--channel", channel, "--trigger", "frame",
-                            "--duration", "0.4", "--log", str(log_path), "-q"])
+                            "--duration", "0.4", "--log", str(log_path), "--log-all", "-q"])
     finally:
         stop.set()
         sender.join(timeout=2)
