@@ -95,7 +95,11 @@ def open_bus(spec: BusSpec, **kwargs) -> can.BusABC:
     try:
         return can.Bus(interface=spec.interface, channel=spec.channel, **options)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
-        raise BusOpenError(f"cannot open CAN bus {spec.describe()}: {exc}") from None
+        hint = ""
+        if spec.interface == "udp_multicast" and "msgpack" in str(exc):
+            from firmware_py.extras import needs_extra  # noqa: PLC0415
+            hint = f"; {needs_extra('udp_multicast', 'udp')}"
+        raise BusOpenError(f"cannot open CAN bus {spec.describe()}: {exc}{hint}") from None
 
 
 def bus_socket(bus: can.BusABC) -> socket.socket | None:

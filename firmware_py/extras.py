@@ -30,8 +30,12 @@ def extra_for(exc: ImportError) -> str | None:
     return EXTRA_OF_MODULE.get(name)
 
 
+def needs_extra(what: str, extra: str) -> str:
+    return f"{what} needs the [{extra}] extra: pip install '{PACKAGE}[{extra}]'"
+
+
 def missing_extra_line(what: str, extra: str) -> str:
-    return f"error: {what} needs the [{extra}] extra: pip install '{PACKAGE}[{extra}]'"
+    return f"error: {needs_extra(what, extra)}"
 
 
 def report_missing_extra(what: str, exc: ImportError) -> int:

@@ -105,12 +105,25 @@ def test_missing_extra_is_one_line_naming_the_install(capsys):
         extras.report_missing_extra("'run'", ModuleNotFoundError("x", name="firmware_py.nothing"))
 
 
-def test_a_verb_whose_extra_is_missing_exits_2_without_a_traceback(tmp_path):
-    # A directory early on the path whose 'rich' cannot be imported: what a base install sees.
-    blocker = tmp_path / "rich"
+def _without(tmp_path, module: str) -> dict:
+    """An environment whose ``module`` cannot be imported: what a base install sees."""
+    blocker = tmp_path / module
     blocker.mkdir()
-    (blocker / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'rich'\", name='rich')\n")
-    env = {**_env(), "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+    (blocker / "__init__.py").write_text(f"raise ModuleNotFoundError({f'No module named {module}'!r}, name={module!r})\n")
+    return {**_env(), "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+
+
+def test_udp_multicast_without_msgpack_names_the_udp_extra(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "firmware_py", "run", "--interface", "udp_multicast",
+                          "--duration", "0.2", "-q"], capture_output=True, text=True,
+                         env=_without(tmp_path, "msgpack"), timeout=60)
+    assert out.returncode == 3, out.stderr
+    assert "needs the [udp] extra: pip install 'susp-controller[udp]'" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_a_verb_whose_extra_is_missing_exits_2_without_a_traceback(tmp_path):
+    env = _without(tmp_path, "rich")
     out = subprocess.run([sys.executable, "-m", "firmware_py", "monitor", "--once"], capture_output=True,
                          text=True, env=env, timeout=60)
     assert out.returncode == 2
