@@ -44,6 +44,7 @@ import collections
 import datetime
 import gzip
 import io
+import itertools
 import json
 import math
 import os
@@ -57,7 +58,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import can
-from can.io.blf import (BLFParseError, LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION,
+from can.io.blf import (BLFParseError, CAN_ERROR_EXT, CAN_FD_MESSAGE, CAN_FD_MESSAGE_64, CAN_MESSAGE,
+                        CAN_MESSAGE2, LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION,
                         OBJ_HEADER_BASE_STRUCT, ZLIB_DEFLATE)
 
 from firmware_py.codec import FrameDecoder, load_database, sent_frame_ids
@@ -68,6 +70,9 @@ PROGRESS_EVERY_FRAMES = 4096
 # Message object can be refilled for every output frame (Message() costs more than the write).
 SERIALISING_WRITERS = frozenset((".log", ".asc", ".blf", ".csv", ".trc", ".txt"))
 MALFORMED_SHOWN = 20
+# BLF object types python-can's BLFReader turns into frames; every other object is skipped
+FRAME_OBJECT_TYPES = frozenset((CAN_MESSAGE, CAN_MESSAGE2, CAN_FD_MESSAGE, CAN_FD_MESSAGE_64,
+                                CAN_ERROR_EXT))
 
 
 # ------------------------------------------------------------------------------------------
@@ -86,7 +91,7 @@ class ReadReport:
     malformed_count: int = 0
     stopped_early: bool = False   # a format python-can cannot resume
     bytes_read: int = 0
-    # BLF objects outside log containers (no frames of their own in python-can's reader)
+    # BLF objects that are not frames (outside log containers, or of a type python-can skips)
     skipped_objects: int = 0
     skipped_object_types: dict[int, int] = field(default_factory=dict)
 
@@ -104,8 +109,10 @@ class ReadReport:
 class _LineSource:
     """A text-file stand-in for python-can's text readers that counts lines and bytes.
 
-    It hands out one persistent line iterator, so a reader whose generator died on a bad line
-    can be iterated again and continues after that line.
+    It hands out one persistent line iterator, so a reader made after a bad line continues
+    after that line. Until the first frame it keeps the lines read (the header python-can
+    parses: date, number base, timestamp format, trigger block), and it keeps the latest
+    trigger-block line: a new reader fed these first is in the state the first one was in.
     """
 
     def __init__(self, binary_file, report: ReadReport):
@@ -113,6 +120,9 @@ class _LineSource:
         self._report = report
         self.line_no = 0
         self.last_line = ""
+        self.prelude: list[str] = []   # the lines before the first frame
+        self.in_prelude = True
+        self.trigger_line = ""
         self._lines = self._iterate()
 
     def _iterate(self) -> Iterator[str]:
@@ -122,7 +132,29 @@ class _LineSource:
             report.bytes_read += len(raw)
             line = raw.decode("utf-8", "replace")
             self.last_line = line
+            if self.in_prelude:
+                self.prelude.append(line)
+            if line.lstrip()[:18].lower() == "begin triggerblock":
+                self.trigger_line = line
             yield line
+
+    def first_frame_read(self) -> None:
+        """The line just read gave the first frame: the prelude is complete without it."""
+        if self.in_prelude:
+            self.in_prelude = False
+            self.prelude.pop()
+
+    def bad_line_read(self) -> None:
+        """The line just read cannot be parsed: not part of what a new reader replays."""
+        if self.in_prelude and self.prelude:
+            self.prelude.pop()
+
+    def restart(self) -> "_ReplayedLines":
+        """Lines for a new reader: the prelude and trigger block again, then the rest."""
+        replay = list(self.prelude)
+        if self.trigger_line:
+            replay.append(self.trigger_line)
+        return _ReplayedLines(replay, self)
 
     def __iter__(self) -> Iterator[str]:
         return self._lines
@@ -136,6 +168,27 @@ class _LineSource:
     @property
     def closed(self) -> bool:
         return self._file.closed
+
+
+class _ReplayedLines:
+    """Some lines again (not counted), then the rest of a _LineSource."""
+
+    def __init__(self, lines: list[str], source: _LineSource):
+        self._lines = itertools.chain(lines, source)
+        self._source = source
+
+    def __iter__(self) -> Iterator[str]:
+        return self._lines
+
+    def __bool__(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        self._source.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._source.closed
 
 
 def _open_binary(path: Path):
@@ -253,32 +306,50 @@ def _read_text(path: Path, kind: str, report: ReadReport) -> Iterator[can.Messag
         yield from _read_candump(path, report, as_messages=True)
         return
     source = _LineSource(_open_binary(path), report)
-    reader = can.ASCReader(source, relative_timestamp=False)
+    lines = source
     while True:
+        # After a bad line python-can's generator has ended: a new reader, given the header
+        # and the trigger block again (its number base and start time), goes on after it.
+        reader = can.ASCReader(lines, relative_timestamp=False)
         try:
             for msg in reader:
+                if source.in_prelude:
+                    source.first_frame_read()
                 yield msg
             return
         except Exception as exc:  # noqa: BLE001 - any parse error of one line is that line's
             report.add(f"line {source.line_no}", f"{type(exc).__name__}: {exc}",
                        source.last_line.strip())
-            # The next iteration must not parse a header again: keep base and start time.
-            reader._extract_header = lambda: None  # noqa: SLF001
+            source.bad_line_read()
         if source.closed:
             return
+        lines = source.restart()
 
 
 class _ResilientBLF:
-    """Walks a BLF file's objects; python-can's parser decodes each log container."""
+    """Walks a BLF file's objects and its log containers' objects here; python-can's public
+    ``BLFReader`` decodes the frames.
+
+    Each run of intact objects of a container is handed to a ``can.BLFReader`` over an
+    in-memory file: this file's own header and one uncompressed log container holding just
+    those objects, so python-can computes the same timestamps as on the whole file and never
+    sees a damaged object. An object split across containers is joined here; one python-can
+    cannot decode is isolated (each object of that run on its own) and skipped with its offset.
+    """
 
     def __init__(self, path: Path, report: ReadReport):
         self.report = report
         try:
-            self.reader = can.BLFReader(str(path))  # parses (and validates) the file header
+            reader = can.BLFReader(str(path))  # parses (and validates) the file header
         except struct.error as exc:  # shorter than a file header: a logger killed before flushing
             raise BLFParseError(f"not a BLF file (header unreadable: {exc})") from None
-        self.file = self.reader.file
+        self.file = reader.file
+        header_size = self.file.tell()
+        self.file.seek(0)
+        self.file_header = self.file.read(header_size)
+        self._reader = reader
         self.frames = 0
+        self.tail = b""            # the first part of an object that continues in the next container
 
     def _resync(self, start: int) -> bool:
         """Seek to the next b'LOBJ' at or after file offset ``start``; False at EOF."""
@@ -300,7 +371,6 @@ class _ResilientBLF:
     def __iter__(self) -> Iterator[can.Message]:
         f = self.file
         base_size = OBJ_HEADER_BASE_STRUCT.size
-        reader = self.reader
         try:
             while True:
                 object_start = f.tell()
@@ -316,7 +386,7 @@ class _ResilientBLF:
                 if signature != b"LOBJ" or obj_size < base_size:
                     self.report.add(f"BLF offset {object_start} (after frame {self.frames})",
                                     "corrupt object header; skipped to the next object")
-                    self._drop_split_object()
+                    self.tail = b""   # its second half is lost: no made-up frame from the first
                     if not self._resync(object_start + 1):
                         return
                     continue
@@ -331,18 +401,13 @@ class _ResilientBLF:
                     continue
                 yield from self._container(body, object_start, truncated)
         finally:
-            reader.stop()
-
-    def _drop_split_object(self) -> None:
-        """An object split across containers loses its second half with a skipped container:
-        its first half must not be joined onto the next good container (a made-up frame)."""
-        self.reader._tail = b""  # noqa: SLF001
+            self._reader.stop()
 
     def _container(self, body: bytes, offset: int, truncated: bool) -> Iterator[can.Message]:
         where = f"BLF offset {offset} (after frame {self.frames})"
         if len(body) < LOG_CONTAINER_STRUCT.size:
             self.report.add(where, "truncated log container")
-            self._drop_split_object()
+            self.tail = b""
             return
         method, _ = LOG_CONTAINER_STRUCT.unpack_from(body)
         payload = body[LOG_CONTAINER_STRUCT.size:]
@@ -354,39 +419,85 @@ class _ResilientBLF:
                 data = zlib.decompressobj().decompress(payload)
             except zlib.error as exc:
                 self.report.add(where, f"log container not decompressible ({exc}); skipped")
-                self._drop_split_object()
+                self.tail = b""
                 return
         else:
             self.report.add(where, f"unknown container compression {method}; skipped")
-            self._drop_split_object()
+            self.tail = b""
             return
         if truncated:
             self.report.add(where, "log container truncated at end of file; frames up to the cut kept")
         yield from self._parse(data, where)
 
     def _parse(self, data: bytes, where: str) -> Iterator[can.Message]:
-        reader = self.reader
-        buffer = reader._tail + data if reader._tail else data  # noqa: SLF001
-        start = 0
+        """The container's complete objects, in runs of intact ones, through python-can; the
+        last, incomplete one waits for the next container (as python-can's reader does)."""
+        buffer = self.tail + data if self.tail else data
+        base_size = OBJ_HEADER_BASE_STRUCT.size
+        size = len(buffer)
+        run: list[tuple[int, int]] = []      # (start, end) of the intact objects of the run
+        pos = 0
         while True:
-            view = buffer[start:] if start else buffer
-            try:
-                for msg in reader._parse_data(view):  # noqa: SLF001
-                    self.frames += 1
-                    yield msg
+            # padding between objects: python-can looks for the next signature within 8 bytes
+            found = buffer.find(b"LOBJ", pos, pos + 8)
+            if found < 0 and pos + 8 > size:
                 break
-            except struct.error:
-                break  # the rest of an object continues in the next container (python-can too)
-            except BLFParseError as exc:
-                bad = start + reader._pos  # noqa: SLF001
+            if found >= 0 and found + base_size > size:
+                break                        # the object's header continues in the next container
+            obj_size = OBJ_HEADER_BASE_STRUCT.unpack_from(buffer, found)[3] if found >= 0 else 0
+            if found < 0 or obj_size < base_size:
+                bad = pos if found < 0 else found
                 self.report.add(f"{where}, object at container byte {bad}",
-                                f"corrupt object ({exc or 'bad signature'}); skipped to the next object")
+                                "corrupt object (bad signature or size); skipped to the next object")
+                yield from self._decode_run(buffer, run, where)
+                run = []
                 nxt = buffer.find(b"LOBJ", bad + 1)
                 if nxt < 0:
-                    reader._tail = b""  # noqa: SLF001
+                    self.tail = b""
                     return
-                start = nxt
-        reader._tail = buffer[start + reader._pos:]  # noqa: SLF001
+                pos = nxt
+                continue
+            end = found + obj_size
+            if end > size:
+                break                        # the object continues in the next container
+            obj_type = OBJ_HEADER_BASE_STRUCT.unpack_from(buffer, found)[4]
+            if obj_type not in FRAME_OBJECT_TYPES:
+                self.report.skip_object(obj_type)
+            run.append((found, end))
+            pos = end
+        yield from self._decode_run(buffer, run, where)
+        self.tail = buffer[pos:]
+
+    def _container_file(self, objects: bytes) -> io.BytesIO:
+        size = OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(objects)
+        return io.BytesIO(b"".join((
+            self.file_header,
+            OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, size, LOG_CONTAINER),
+            LOG_CONTAINER_STRUCT.pack(NO_COMPRESSION, len(objects)), objects, bytes(size % 4))))
+
+    def _decode(self, objects: bytes) -> list[can.Message]:
+        reader = can.BLFReader(self._container_file(objects))
+        try:
+            return list(reader)
+        finally:
+            reader.stop()
+
+    def _decode_run(self, buffer: bytes, run: list[tuple[int, int]], where: str) -> Iterator[can.Message]:
+        if not run:
+            return
+        try:
+            messages = self._decode(buffer[run[0][0]:run[-1][1]])
+        except Exception:  # noqa: BLE001 - python-can's error on one of these objects: find it
+            messages = []
+            for start, end in run:
+                try:
+                    messages.extend(self._decode(buffer[start:end]))
+                except Exception as exc:  # noqa: BLE001 - that object's own error
+                    self.report.add(f"{where}, object at container byte {start}",
+                                    f"object python-can cannot decode ({type(exc).__name__}: {exc}); "
+                                    "skipped")
+        self.frames += len(messages)
+        yield from messages
 
 
 def _read_generic(path: Path, report: ReadReport) -> Iterator[can.Message]:
@@ -940,8 +1051,8 @@ def _main(args: argparse.Namespace) -> int:
         print(f"warning: {in_path}: {result.read.malformed_count - MALFORMED_SHOWN} more malformed "
               "records", file=sys.stderr)
     if result.read.skipped_objects:
-        print(f"warning: {in_path}: {result.read.skipped_objects} BLF object(s) outside log "
-              f"containers skipped (types {_type_counts(result.read.skipped_object_types)})",
+        print(f"warning: {in_path}: {result.read.skipped_objects} BLF object(s) skipped (types "
+              f"{_type_counts(result.read.skipped_object_types)}): not CAN frames",
               file=sys.stderr)
     info = summary(result, in_path, args.output)
     if args.json:

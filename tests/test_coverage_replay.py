@@ -389,3 +389,93 @@ def test_summary_reports_the_fault_flags_by_name(tmp_path, config):
     assert info["frames"]["received_by_id"][f"0x{SUSP_MODE_REQ:03X}"] == 10
     assert info["frames"]["received_by_id"][f"0x{IMU_ACCEL:03X}"] == 100
     assert not math.isnan(info["log_time"]["duration_s"])
+
+
+# ------------------------------------------------------------------------------------------
+# python-can through its public API only
+# ------------------------------------------------------------------------------------------
+def test_replay_uses_no_private_python_can_reader_names():
+    source = open(rp.__file__, encoding="utf-8").read()
+    for name in ("_tail", "_parse_data", "_pos", "_extract_header"):
+        assert f"._{name[1:]}" not in source.replace("self.tail", ""), name
+
+
+def _message_fields(m: can.Message) -> tuple:
+    return (m.timestamp, m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_rx, m.channel,
+            m.is_error_frame, m.is_fd, m.dlc)
+
+
+@pytest.mark.parametrize("compression_level", [0, -1])
+def test_blf_frames_are_exactly_python_cans_with_objects_split_across_containers(tmp_path, compression_level):
+    frames = sensor_frames(40)
+    raw, containers = _blf(tmp_path, frames, compression_level=compression_level)
+    assert len(containers) > 10            # 512-byte containers: many objects are split
+    with can.BLFReader(str(tmp_path / "in.blf")) as reader:
+        expected = [_message_fields(m) for m in reader]
+    report = rp.ReadReport()
+    got = [_message_fields(m) for m in rp.read_log(tmp_path / "in.blf", report)]
+    assert got == expected and len(got) == len(frames)
+    assert report.malformed_count == 0 and report.skipped_objects == 0
+
+
+APP_TEXT = 65    # a BLF comment object: python-can makes no frame of it
+
+
+def _foreign_object(obj_type: int = APP_TEXT) -> bytes:
+    import struct
+    v1 = struct.pack("<LHHQ", 1, 0, 0, 0)   # flags, client index, object version, timestamp
+    payload = b"comment!"
+    size = OBJ_HEADER_BASE_STRUCT.size + len(v1) + len(payload)
+    return OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size + len(v1), 1, size,
+                                       obj_type) + v1 + payload
+
+
+def test_skipped_blf_objects_are_counted_inside_and_outside_containers(tmp_path, capsys):
+    frames = sensor_frames(20)
+    raw, containers = _blf(tmp_path, frames, compression_level=0)
+    first, second = containers[0], containers[1]
+    body_at = first + OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size
+    data = bytes(raw[body_at:first + OBJ_HEADER_BASE_STRUCT.unpack_from(raw, first)[3]])
+    inner = _foreign_object() + data            # a comment before the container's frames
+    size = OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(inner)
+    container = (OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, size, LOG_CONTAINER)
+                 + LOG_CONTAINER_STRUCT.pack(0, len(inner)) + inner + bytes(size % 4))
+    outside = _foreign_object()                 # a comment between containers
+    damaged = bytes(raw[:first]) + container + outside + bytes(raw[second:])
+    path = tmp_path / "comments.blf"
+    path.write_bytes(damaged)
+    report = rp.ReadReport()
+    times = [m.timestamp for m in rp.read_log(path, report)]
+    assert len(times) == len(frames) and report.malformed_count == 0
+    assert report.skipped_objects == 2 and report.skipped_object_types == {APP_TEXT: 2}
+    assert cli.main(["replay", str(path), "-o", str(tmp_path / "o.log"), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["malformed"]["blf_objects_skipped"] == 2
+    assert f"warning: {path}: 2 BLF object(s) skipped (types {APP_TEXT}: 2)" in captured.err
+
+
+def test_asc_reading_goes_on_after_bad_lines_with_the_header_state(tmp_path):
+    path = tmp_path / "dec.asc"
+    path.write_text(
+        "date Mon Jan 01 00:00:10.000 2024\n"
+        "base dec  timestamps absolute\n"
+        "no internal events logged\n"
+        "garbage before the first frame: python-can ignores it\n"
+        "Begin Triggerblock Mon Jan 01 00:00:10.000 2024\n"
+        " 0.010000 1  272             Rx   d 2 01 02\n"
+        " 0.020000 1  272             Rx   d 2 ZZ 02\n"        # bad data byte
+        " 0.030000 1  288             Rx   d 1 03\n"
+        " 0.040000 1  272             Rx   d 2 ZZ 02\n"
+        " 0.050000 1  289             Rx   d 1 04\n"
+        "End TriggerBlock\n")
+    clean = path.read_text().replace(" 0.020000 1  272             Rx   d 2 ZZ 02\n", "") \
+                            .replace(" 0.040000 1  272             Rx   d 2 ZZ 02\n", "")
+    clean_path = tmp_path / "clean.asc"
+    clean_path.write_text(clean)
+    with can.ASCReader(str(clean_path), relative_timestamp=False) as reader:
+        expected = [_message_fields(m) for m in reader]
+    report = rp.ReadReport()
+    got = [_message_fields(m) for m in rp.read_log(path, report)]
+    assert [m.position for m in report.malformed] == ["line 7", "line 9"]
+    assert got == expected
+    assert [f[1] for f in got] == [272, 288, 289]          # decimal IDs after each bad line too
