@@ -17,6 +17,8 @@ from plant_sim import codec
 from plant_sim.params import DEFAULT_VEHICLE, PRESETS, load_vehicle
 
 CYCLE_S = 0.01
+DISTRIBUTION = "susp-controller"
+SIM_MODULES = ("numba", "llvmlite", "scipy", "matplotlib", "tqdm")
 DAMPER_CMD = codec.frame_id("DAMPER_CMD")
 # The socket buffer the plant asks for: the controller's commands must not be dropped while it
 # integrates (4 MiB, as the controller's own bus).
@@ -279,9 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    from firmware_py.extras import report_missing_extra, version_line  # noqa: PLC0415
     if argv[:1] == ["--version"]:
-        print(version_line("susp-plant"))
+        # the plant imports nothing of the controller: the version comes from the distribution
+        from importlib.metadata import version  # noqa: PLC0415
+        print(f"susp-plant {version(DISTRIBUTION)}")
         return 0
     args = build_parser().parse_args(argv)
     handlers = {"tracks": _cmd_tracks, "modes": _cmd_modes, "calibrate": _cmd_calibrate, "run": _cmd_run,
@@ -289,7 +292,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return handlers[args.verb](args)
     except ImportError as exc:     # the plant's integrator needs the [sim] extra
-        return report_missing_extra(f"'plant_sim {args.verb}'", exc)
+        if (exc.name or "").split(".")[0] not in SIM_MODULES:
+            raise
+        print(f"error: 'plant_sim {args.verb}' needs the [sim] extra: pip install '{DISTRIBUTION}[sim]'",
+              file=sys.stderr)
+        return 2
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
