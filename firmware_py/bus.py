@@ -23,6 +23,8 @@ from pathlib import Path
 
 import can
 
+from firmware_py.schema import ConfigError
+
 log = logging.getLogger("firmware_py.bus")
 
 # linux/asm-generic/socket.h; not exported by Python's socket module
@@ -47,6 +49,17 @@ class BusSpec:
 
 
 def resolve_bus_spec(config, interface: str | None = None, channel: str | None = None) -> BusSpec:
+    """Where the bus comes from (see the module doc); an interface python-can does not know is
+    a ConfigError (a usage error, exit 2), not a bus that fails to open."""
+    spec = _resolve_bus_spec(config, interface, channel)
+    if spec.interface not in can.VALID_INTERFACES:
+        raise ConfigError("bus.interface", spec.interface,
+                          f"unknown CAN interface (from {spec.source}): give one of "
+                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
+    return spec
+
+
+def _resolve_bus_spec(config, interface: str | None, channel: str | None) -> BusSpec:
     bus_cfg = config.bus
     if interface is not None:
         return BusSpec(interface, channel or bus_cfg.channel, "command line",
@@ -55,7 +68,9 @@ def resolve_bus_spec(config, interface: str | None = None, channel: str | None =
         try:
             pc = can.util.load_config()
         except (can.CanError, ValueError, OSError) as exc:
-            raise BusOpenError(f"python-can configuration is unusable: {exc}") from None
+            raise ConfigError("bus.use_python_can_config", True,
+                              f"python-can configuration (can.rc, CAN_* environment) is unusable: "
+                              f"{exc}: fix it, or give --interface") from None
         extra = {k: v for k, v in pc.items() if k not in ("interface", "channel")}
         extra.setdefault("bitrate", bus_cfg.bitrate)
         chan = channel or pc.get("channel") or bus_cfg.channel

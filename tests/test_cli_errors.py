@@ -174,3 +174,24 @@ def test_bad_configuration_key_names_the_key(argv, bad_config, candump_log, tmp_
     proc = cli(*(subst.get(a, a) for a in argv), "--config", str(bad_config))
     assert proc.returncode == EXIT_USAGE
     assert "controler" in error_line(proc)
+
+
+def test_unknown_interface_from_python_cans_configuration_is_a_usage_error(tmp_path):
+    config = tmp_path / "pc.toml"
+    config.write_text("[bus]\nuse_python_can_config = true\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), CAN_INTERFACE="no-such-adapter", CAN_CHANNEL="x")
+    proc = subprocess.run([sys.executable, "-m", "firmware_py", "run", "--config", str(config),
+                           "--duration", "0.1", "-q"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == EXIT_USAGE
+    line = error_line(proc)
+    assert "no-such-adapter" in line and "python-can configuration" in line and "--interface" in line
+
+
+def test_an_interface_python_can_does_not_know_is_a_configuration_error():
+    from firmware_py.bus import resolve_bus_spec
+    from firmware_py.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="no-such-adapter.*unknown CAN interface.*socketcan"):
+        resolve_bus_spec(load_config(), "no-such-adapter", "x")
+    assert resolve_bus_spec(load_config(), "virtual", "x").interface == "virtual"

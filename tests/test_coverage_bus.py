@@ -73,10 +73,12 @@ def test_python_can_config_is_ignored_when_disabled(clean_python_can_config, mon
 
 
 @pytest.mark.parametrize("interface", [None, "nosuchbackend"])
-def test_unusable_python_can_config_is_one_bus_error(clean_python_can_config, monkeypatch, interface):
+def test_unusable_python_can_config_is_one_configuration_error(clean_python_can_config, monkeypatch,
+                                                               interface):
+    from firmware_py.config import ConfigError
     if interface:
         monkeypatch.setenv("CAN_INTERFACE", interface)
-    with pytest.raises(BusOpenError, match="python-can configuration is unusable"):
+    with pytest.raises(ConfigError, match="python-can configuration .* is unusable"):
         resolve_bus_spec(_pc_config())
 
 
