@@ -191,11 +191,14 @@ def _dispatch(argv: list[str]) -> int:
             except ValueError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 2
-        metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
-                                  args.seed, bus=args.bus, channel=args.channel,
-                                  realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
-                                  tap=tap, process_faults=process_faults, vehicle=args.vehicle,
-                                  join_at_s=args.join_at)
+        try:
+            metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
+                                      args.seed, bus=args.bus, channel=args.channel,
+                                      realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
+                                      tap=tap, process_faults=process_faults, vehicle=args.vehicle,
+                                      join_at_s=args.join_at)
+        except OSError as exc:
+            return _bus_or_io_error(exc, args)
         print(json.dumps(_headline(metrics), indent=1))
         truth = ", truth.npz" if args.bus == "virtual" else ""
         print(f"wrote {args.out}/metrics.json, can.log, report.png{truth}")
@@ -221,6 +224,17 @@ def _dispatch(argv: list[str]) -> int:
         return 0
     parser.error(f"unknown verb {args.verb}")
     return 2
+
+
+def _bus_or_io_error(exc: OSError, args) -> int:
+    """One line for what the run could not open: its output directory or its bus (exit 3)."""
+    if exc.filename is not None:
+        print(f"error: {exc.filename}: {exc.strerror or exc}: give --out a writable directory",
+              file=sys.stderr)
+    else:
+        print(f"error: cannot open CAN bus {args.bus}:{args.channel or 'default channel'}: {exc}: "
+              "check --bus and --channel (is the interface up?)", file=sys.stderr)
+    return 3
 
 
 def _headline(m: dict) -> dict:

@@ -195,3 +195,20 @@ def test_an_interface_python_can_does_not_know_is_a_configuration_error():
     with pytest.raises(ConfigError, match="no-such-adapter.*unknown CAN interface.*socketcan"):
         resolve_bus_spec(load_config(), "no-such-adapter", "x")
     assert resolve_bus_spec(load_config(), "virtual", "x").interface == "virtual"
+
+
+def test_hil_with_an_unusable_channel_is_a_bus_error(tmp_path):
+    proc = cli("-m", "hil", "run", "--track", "iso-smooth", "--controller", "passive", "--duration", "0.5",
+               "--bus", "socketcan", "--channel", BAD_CHANNEL, "--out", str(tmp_path / "run"))
+    assert proc.returncode == EXIT_IO
+    line = error_line(proc)
+    assert BAD_CHANNEL in line and "cannot open CAN bus" in line
+
+
+def test_hil_with_an_unwritable_output_is_an_io_error(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    proc = cli("-m", "hil", "run", "--track", "iso-smooth", "--controller", "passive", "--duration", "0.5",
+               "--out", str(blocker / "run"))
+    assert proc.returncode == EXIT_IO
+    assert "give --out a writable directory" in error_line(proc)
