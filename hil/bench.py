@@ -426,6 +426,20 @@ def _open_pair():
             can.Bus(interface="virtual", channel=channel))
 
 
+def _stop_source(feeder, ctrl_bus, feed_bus) -> None:
+    """Ends a loop's sensor source and closes its pair of buses (every loop's ``finally``)."""
+    feeder.stop_event.set()
+    feeder.join(timeout=2.0)
+    ctrl_bus.shutdown()
+    feed_bus.shutdown()
+
+
+def _raise_source_error(feeder) -> None:
+    """A loop's figures mean nothing if its sensor source failed."""
+    if feeder.error is not None:
+        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+
+
 def _send_frames(bus, frames, clock):
     """Sends the cycle's frames; returns the clock after DAMPER_CMD (the first) was handed over."""
     t_cmd = None
@@ -483,12 +497,8 @@ def bench_clock_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
             tx_done[i] = _send_frames(ctrl_bus, frames, clock)
     finally:
         trigger.stop()
-        feeder.stop_event.set()
-        feeder.join(timeout=2.0)
-        ctrl_bus.shutdown()
-        feed_bus.shutdown()
-    if feeder.error is not None:
-        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+        _stop_source(feeder, ctrl_bus, feed_bus)
+    _raise_source_error(feeder)
     out = _loop_figures(probe.lateness, probe.start, period, trigger.overruns, rx_last, tx_done,
                         probe.start)
     compute = [e - s for s, e in zip(probe.start, probe.end)]
@@ -537,12 +547,8 @@ def bench_naive_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> 
             rx_last[i] = last
             tx_done[i] = _send_frames(ctrl_bus, frames, clock)
     finally:
-        feeder.stop_event.set()
-        feeder.join(timeout=2.0)
-        ctrl_bus.shutdown()
-        feed_bus.shutdown()
-    if feeder.error is not None:
-        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+        _stop_source(feeder, ctrl_bus, feed_bus)
+    _raise_source_error(feeder)
     # Deadlines without a cycle: grid slots passed minus cycles run (lateness is unbounded here).
     slots = int(math.floor((starts[-1] - t0) / period)) if cycles else 0
     overruns = max(0, slots - cycles)
@@ -586,12 +592,8 @@ def bench_ratekeeper_loop(config, traffic: SensorTraffic, cycles: int, mode=None
             rx_last[i] = last
             tx_done[i] = _send_frames(ctrl_bus, frames, clock)
     finally:
-        feeder.stop_event.set()
-        feeder.join(timeout=2.0)
-        ctrl_bus.shutdown()
-        feed_bus.shutdown()
-    if feeder.error is not None:
-        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+        _stop_source(feeder, ctrl_bus, feed_bus)
+    _raise_source_error(feeder)
     return _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, starts)
 
 
@@ -658,12 +660,8 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
                 if gc_control and trigger.deadline - clock() > period / 2:
                     gc.collect(0)
     finally:
-        feeder.stop_event.set()
-        feeder.join(timeout=2.0)
-        ctrl_bus.shutdown()
-        feed_bus.shutdown()
-    if feeder.error is not None:
-        raise RuntimeError(f"feeder failed: {feeder.error!r}")
+        _stop_source(feeder, ctrl_bus, feed_bus)
+    _raise_source_error(feeder)
     out = _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, starts,
                         fallbacks=trigger.fallbacks)
     out["fallback_lateness_ms"] = _percentiles(fallback_lateness, 1e3)

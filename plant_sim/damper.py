@@ -33,13 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from numba import njit
-except ImportError:  # the same code runs (slowly) as plain Python without numba
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+from plant_sim.jit import njit
 
 DAMPER_TOML = Path(__file__).resolve().parent / "data" / "damper.toml"
 

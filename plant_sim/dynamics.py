@@ -50,13 +50,7 @@ import numpy as np
 
 from plant_sim.damper import friction_force, valve_force_rate
 
-try:
-    from numba import njit
-except ImportError:  # the same code runs (slowly) as plain Python without numba
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+from plant_sim.jit import njit
 
 N_STATE = 26
 # Valve force of the semi-active damper per corner (the Maxwell element, plant_sim.damper).
