@@ -435,7 +435,7 @@ class _ResilientBLF:
         buffer = self.tail + data if self.tail else data
         base_size = OBJ_HEADER_BASE_STRUCT.size
         size = len(buffer)
-        run: list[tuple[int, int]] = []      # (start, end) of the intact objects of the run
+        run: list[tuple[int, int, bool]] = []   # (start, end, is a frame) of the run's intact objects
         pos = 0
         while True:
             # padding between objects: python-can looks for the next signature within 8 bytes
@@ -461,9 +461,10 @@ class _ResilientBLF:
             if end > size:
                 break                        # the object continues in the next container
             obj_type = OBJ_HEADER_BASE_STRUCT.unpack_from(buffer, found)[4]
-            if obj_type not in FRAME_OBJECT_TYPES:
+            is_frame = obj_type in FRAME_OBJECT_TYPES
+            if not is_frame:
                 self.report.skip_object(obj_type)
-            run.append((found, end))
+            run.append((found, end, is_frame))
             pos = end
         yield from self._decode_run(buffer, run, where)
         self.tail = buffer[pos:]
@@ -482,20 +483,30 @@ class _ResilientBLF:
         finally:
             reader.stop()
 
-    def _decode_run(self, buffer: bytes, run: list[tuple[int, int]], where: str) -> Iterator[can.Message]:
+    def _decode_run(self, buffer: bytes, run: list[tuple[int, int, bool]],
+                    where: str) -> Iterator[can.Message]:
+        """One frame per frame object; when python-can raises or gives fewer (it drops an
+        object it cannot unpack or whose header version it does not know), each object on its
+        own, so the one it cannot decode is reported and the others kept."""
         if not run:
             return
         try:
             messages = self._decode(buffer[run[0][0]:run[-1][1]])
         except Exception:  # noqa: BLE001 - python-can's error on one of these objects: find it
+            messages = None
+        if messages is None or len(messages) != sum(is_frame for _, _, is_frame in run):
             messages = []
-            for start, end in run:
+            for start, end, is_frame in run:
                 try:
-                    messages.extend(self._decode(buffer[start:end]))
+                    decoded = self._decode(buffer[start:end])
                 except Exception as exc:  # noqa: BLE001 - that object's own error
+                    decoded, reason = [], f"{type(exc).__name__}: {exc}"
+                else:
+                    reason = "no frame from it"
+                if is_frame and not decoded:
                     self.report.add(f"{where}, object at container byte {start}",
-                                    f"object python-can cannot decode ({type(exc).__name__}: {exc}); "
-                                    "skipped")
+                                    f"frame object python-can cannot decode ({reason}); skipped")
+                messages.extend(decoded)
         self.frames += len(messages)
         yield from messages
 

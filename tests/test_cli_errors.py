@@ -212,3 +212,30 @@ def test_hil_with_an_unwritable_output_is_an_io_error(tmp_path):
                "--out", str(blocker / "run"))
     assert proc.returncode == EXIT_IO
     assert "give --out a writable directory" in error_line(proc)
+
+
+# -- the same paths in-process (the library's own error handling, counted by coverage) ----------
+def test_in_process_replay_errors(candump_log, tmp_path, capsys):
+    from firmware_py import replay
+
+    assert replay.main([str(candump_log), "-o", str(tmp_path / "o.xyz")]) == EXIT_USAGE
+    bad_gz = tmp_path / "bad.log.gz"
+    bad_gz.write_bytes(b"not gzip\n")
+    assert replay.main([str(bad_gz), "-o", str(tmp_path / "o.log")]) == EXIT_IO
+    assert replay.main([str(candump_log), "-o", str(tmp_path / "o.log"),
+                        "--compare", str(tmp_path / "nope.log")]) == EXIT_USAGE
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 3
+    with pytest.raises(replay.ReplayUsageError):
+        replay.main([str(candump_log), "-o", str(tmp_path / "o.xyz"), "-v"])
+    with pytest.raises(OSError):
+        replay.main([str(bad_gz), "-o", str(tmp_path / "o.log"), "-v"])
+
+
+def test_in_process_monitor_errors(capsys):
+    from firmware_py import monitor
+
+    assert monitor.main(["--interface", "no-such-adapter", "--once"]) == EXIT_USAGE
+    assert monitor.main(["--interface", "socketcan", "--channel", BAD_CHANNEL, "--once"]) == EXIT_IO
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 2 and BAD_CHANNEL in errors[1]

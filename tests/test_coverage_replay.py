@@ -479,3 +479,18 @@ def test_asc_reading_goes_on_after_bad_lines_with_the_header_state(tmp_path):
     assert [m.position for m in report.malformed] == ["line 7", "line 9"]
     assert got == expected
     assert [f[1] for f in got] == [272, 288, 289]          # decimal IDs after each bad line too
+
+
+def test_a_frame_object_python_can_cannot_decode_is_reported_and_the_others_kept(tmp_path):
+    frames = sensor_frames(20)
+    raw, containers = _blf(tmp_path, frames, compression_level=0)
+    # the second object inside container 2 (uncompressed): an unknown header version, which
+    # python-can's reader drops with a log line only
+    inner = containers[2] + OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size
+    first = raw.find(b"LOBJ", inner)
+    second = raw.find(b"LOBJ", first + 4)
+    raw[second + 6] = 9                       # header_version (after signature and header size)
+    times, report = _read_damaged(tmp_path, raw)
+    assert len(times) == len(frames) - 1
+    assert report.malformed_count == 1
+    assert "frame object python-can cannot decode (no frame from it)" in report.malformed[0].reason
