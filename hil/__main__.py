@@ -5,6 +5,8 @@
     compare   the reference's 12 cases for every controller, side by side with [T] tables 5-11
               (hil.compare.run_comparison)
     demo      the short comparison of the README (hil.compare.run_demo)
+    bound     the clairvoyant semi-active optimum on one case -> metrics.json, bound.json
+              (hil.bound.run_bound)
     vcan-vm   the qemu VM with a real Linux vcan stack (hil.vcan_vm)
     bench     timing benchmark of the controller cycle (hil.bench)
     join      controllers joining a driving vehicle against one that ran all along, scored
@@ -102,12 +104,27 @@ def _demo_parser(sub) -> None:
     p.add_argument("--config", default=None)
 
 
+def _bound_parser(sub) -> None:
+    p = sub.add_parser("bound", help="the clairvoyant semi-active optimum (CasADi/IPOPT) replayed in the plant")
+    p.add_argument("--track", required=True, help="track name (python -m plant_sim tracks)")
+    p.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
+    p.add_argument("--duration", type=float, default=None, help="seconds; default: the track's")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--window", type=float, default=None, help="receding-horizon window [s] (default 4)")
+    p.add_argument("--commit", type=float, default=None, help="part of each window kept [s] (default 3)")
+    p.add_argument("--initial-current", type=float, default=None, help="solver start guess [A] (default mid-range)")
+    p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
+    p.add_argument("--config", default=None, help="TOML merged over the defaults")
+    p.add_argument("--out", required=True, type=Path)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hil", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     _run_parser(sub)
     _compare_parser(sub)
     _demo_parser(sub)
+    _bound_parser(sub)
     for verb, (_, text) in DELEGATED.items():
         sub.add_parser(verb, help=text, add_help=False)
     return parser
@@ -222,6 +239,8 @@ def _dispatch(argv: list[str]) -> int:
         result = run_demo(config, args.out, jobs=args.jobs, seed=args.seed)
         print(result["table"])
         return 0
+    if args.verb == "bound":
+        return _bound(config, args)
     parser.error(f"unknown verb {args.verb}")
     return 2
 
@@ -235,6 +254,28 @@ def _bus_or_io_error(exc: OSError, args) -> int:
         print(f"error: cannot open CAN bus {args.bus}:{args.channel or 'default channel'}: {exc}: "
               "check --bus and --channel (is the interface up?)", file=sys.stderr)
     return 3
+
+
+def _bound(config, args) -> int:
+    try:
+        import casadi  # noqa: F401, PLC0415
+    except ModuleNotFoundError:
+        print("error: 'hil bound' needs casadi: pip install casadi", file=sys.stderr)
+        return 2
+    from hil.bound import DEFAULT_COMMIT_S, DEFAULT_WINDOW_S, BoundError, run_bound  # noqa: PLC0415
+    try:
+        bound = run_bound(config, args.track, args.speed_kmh, args.seed, args.out, duration_s=args.duration,
+                          window_s=DEFAULT_WINDOW_S if args.window is None else args.window,
+                          commit_s=DEFAULT_COMMIT_S if args.commit is None else args.commit,
+                          initial_current_A=args.initial_current, settle_s=args.settle,
+                          progress=lambda w: print(f"window at {w['start_s']:g} s: {w['status']}, "
+                                                   f"{w['iterations']} iterations", file=sys.stderr))
+    except (BoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: bound[k] for k in ("cost", "plant", "model_error")}, indent=1))
+    print(f"wrote {args.out}/metrics.json, bound.json, commands.csv")
+    return 0
 
 
 def _headline(m: dict) -> dict:
