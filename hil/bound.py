@@ -495,8 +495,8 @@ def solve_window(fun: _Functions, road: np.ndarray, k0: int, n: int, x_init: np.
         opti.set_initial(X, guess_x.T)
     opti.solver("ipopt", {"expand": False, "print_time": False},
                 {"print_level": 0, "sb": "yes", "max_iter": IPOPT_MAX_ITER, "tol": IPOPT_TOL,
-                 "acceptable_tol": 1e-5, "linear_solver": "mumps", "mu_strategy": "adaptive",
-                 "hessian_approximation": "limited-memory"})
+                 "acceptable_iter": 0, "linear_solver": "mumps", "mu_strategy": "adaptive",
+                 })
     try:
         sol = opti.solve()
         stats = sol.stats()
