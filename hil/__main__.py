@@ -114,6 +114,7 @@ def _bound_parser(sub) -> None:
     p.add_argument("--commit", type=float, default=None, help="part of each window kept [s] (default 3)")
     p.add_argument("--initial-current", type=float, default=None, help="solver start guess [A] (default mid-range)")
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
+    p.add_argument("--vehicle", default="nominal", help="plant_sim vehicle preset or TOML (default nominal)")
     p.add_argument("--config", default=None, help="TOML merged over the defaults")
     p.add_argument("--out", required=True, type=Path)
 
@@ -260,14 +261,14 @@ def _bound(config, args) -> int:
     try:
         import casadi  # noqa: F401, PLC0415
     except ModuleNotFoundError:
-        print("error: 'hil bound' needs casadi: pip install casadi", file=sys.stderr)
+        print("error: 'hil bound' needs casadi: pip install 'susp-controller[sim]'", file=sys.stderr)
         return 2
     from hil.bound import DEFAULT_COMMIT_S, DEFAULT_WINDOW_S, BoundError, run_bound  # noqa: PLC0415
     try:
         bound = run_bound(config, args.track, args.speed_kmh, args.seed, args.out, duration_s=args.duration,
                           window_s=DEFAULT_WINDOW_S if args.window is None else args.window,
                           commit_s=DEFAULT_COMMIT_S if args.commit is None else args.commit,
-                          initial_current_A=args.initial_current, settle_s=args.settle,
+                          initial_current_A=args.initial_current, settle_s=args.settle, vehicle=args.vehicle,
                           progress=lambda w: print(f"window at {w['start_s']:g} s: {w['status']}, "
                                                    f"{w['iterations']} iterations", file=sys.stderr))
     except (BoundError, ValueError) as exc:

@@ -283,10 +283,11 @@ def road_samples(plant, n_intervals: int, model: BoundModel) -> np.ndarray:
     P, _, _, road = plant._kernel_args()
     half = 0.5 * model.h
     n = n_intervals * model.substeps * 2 + 1
-    out = np.zeros((n, 8))
+    # the plant's road lookup also returns the longitudinal acceleration (out[8]): not modelled
+    out = np.zeros((n, 9))
     for k in range(n):
         dyn._road(k * half, road, P, out[k])
-    return out
+    return np.ascontiguousarray(out[:, :8])
 
 
 # --------------------------------------------------------------------------------------------
@@ -561,11 +562,13 @@ def optimise(fun: _Functions, road: np.ndarray, n_total: int, *, window: int, co
 # --------------------------------------------------------------------------------------------
 # The full plant
 # --------------------------------------------------------------------------------------------
-def make_plant(config, track_obj, speed: float, seed: int, record_hz: float):
+def make_plant(vehicle, track_obj, speed: float, seed: int, record_hz: float):
+    """The full plant with its own semi-active damper, starting at rest as ``hil run`` does;
+    ``vehicle``: a ``plant_sim.params`` preset name, TOML file or VehicleParams."""
     from firmware_py.types import ControlMode  # noqa: PLC0415
     from plant_sim.vehicle import VehiclePlant  # noqa: PLC0415
-    return VehiclePlant(config, track_obj, speed, seed, damper="semi-active", record_hz=record_hz,
-                        mode_request=ControlMode.SAFE)
+    return VehiclePlant(vehicle, track_obj, speed, seed, damper="semi-active", record_hz=record_hz,
+                        mode_request=int(ControlMode.SAFE), start_at_rest=True)
 
 
 def replay_in_plant(plant, commands: np.ndarray, period_s: float):
@@ -603,24 +606,33 @@ def model_vs_plant(evaluation: Evaluation, record, model: BoundModel, settle_s: 
 def run_bound(config, track: str, speed_kmh: float | None, seed: int, out_dir: Path | str, *,
               duration_s: float | None = None, window_s: float = DEFAULT_WINDOW_S,
               commit_s: float = DEFAULT_COMMIT_S, initial_current_A: float | None = None,
-              settle_s: float | None = None, progress=None) -> dict:
+              settle_s: float | None = None, vehicle: str = "nominal", progress=None) -> dict:
     """The bound of one case: writes metrics.json (replay in the full plant), bound.json and
     commands.csv into out_dir; returns bound.json's content."""
     from hil import metrics as metrics_mod  # noqa: PLC0415
-    from hil.harness import DEFAULT_SETTLE_S, RECORD_HZ, record_from_plant, resolve_run  # noqa: PLC0415
+    from hil.harness import (DEFAULT_SETTLE_S, RECORD_HZ, metrics_window, record_from_plant,  # noqa: PLC0415
+                             resolve_run, track_is_flat_over)
     from hil.record import BusTrace  # noqa: PLC0415
+    from plant_sim.params import load_vehicle  # noqa: PLC0415
+    from plant_sim.vehicle import drive_profile  # noqa: PLC0415
 
     wall0 = time.perf_counter()
     out_dir = Path(out_dir)
-    track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
+    track_obj, speed, on_track = resolve_run(track, speed_kmh, duration_s, seed)
     period = float(config.runtime.period_s)
+    vehicle_params = load_vehicle(vehicle)
+    drive = drive_profile(vehicle_params, speed, True)
+    settle = DEFAULT_SETTLE_S if settle_s is None else float(settle_s)
+    # the same metrics window and run length as hil run
+    window = metrics_window(drive, on_track, settle, ramp_is_flat=track_is_flat_over(track_obj, drive.ramp_m))
+    duration = round(window["end_s"] / period) * period
+    window["end_s"] = duration
     if window_s <= 0 or commit_s <= 0 or commit_s > window_s:
         raise BoundError("--window and --commit must be > 0 s with --commit <= --window")
     n_total = int(round(duration / period))
     if n_total < 2:
         raise BoundError(f"a drive of {duration} s is shorter than two control periods")
-    settle = min(DEFAULT_SETTLE_S if settle_s is None else float(settle_s), duration / 2.0)
-    plant = make_plant(config, track_obj, speed, seed, RECORD_HZ)
+    plant = make_plant(vehicle_params, track_obj, speed, seed, RECORD_HZ)
     model = linearise_plant(plant, period)
     if abs(model.dead_substeps * model.h - model.dead_time_s) > 1e-9:
         raise BoundError(f"the valve dead time {model.dead_time_s} s is not a multiple of the model step {model.h} s")
@@ -640,10 +652,13 @@ def run_bound(config, track: str, speed_kmh: float | None, seed: int, out_dir: P
     out_dir.mkdir(parents=True, exist_ok=True)
     result = metrics_mod.run_metrics(
         record, BusTrace(), controller=BOUND_CONTROLLER, track=track, speed_kmh=speed,
-        duration_s=duration, seed=seed, settle_s=settle,
+        duration_s=on_track, seed=seed, settle_s=settle, window=window,
         timing_basis="no bus: the optimal command sequence drives the plant's damper drivers in "
                      "process, each period's command at the period's start",
         cycle_lateness_s=[], overruns=0)
+    result["vehicle"] = vehicle_params.name
+    result["simulated_s"] = round(duration, 9)
+    result["bus"] = "none"
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=1) + "\n", "utf-8")
     with open(out_dir / "commands.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
@@ -652,7 +667,8 @@ def run_bound(config, track: str, speed_kmh: float | None, seed: int, out_dir: P
             w.writerow([f"{k * period:.6f}"] + [f"{v:.9g}" for v in cmd])
     statuses = sorted({w["status"] for w in opt["windows"]})
     bound = {
-        "track": track, "speed_kmh": speed, "seed": seed, "duration_s": duration,
+        "track": track, "speed_kmh": speed, "seed": seed, "vehicle": vehicle_params.name,
+        "duration_s": on_track, "simulated_s": duration, "window": window,
         "cost": ev.cost, "cost_comfort": ev.comfort, "cost_lift_off": ev.lift_penalty,
         "cost_end_stop": ev.stop_penalty,
         "model_rms": {"heave": _rms(ev.accel[:, 0]), "roll": _rms(ev.accel[:, 1]),
@@ -663,7 +679,7 @@ def run_bound(config, track: str, speed_kmh: float | None, seed: int, out_dir: P
                    "iterations": int(sum(w["iterations"] for w in opt["windows"])),
                    "windows": opt["windows"], "window_s": window_s, "commit_s": commit_s,
                    "initial_current_A": start, "wall_s": round(solve_s, 1)},
-        "model_error": model_vs_plant(ev, record, model, settle),
+        "model_error": model_vs_plant(ev, record, model, window["start_s"]),
         "plant": {k: result[k] for k in ("heave_rms", "pitch_rms", "roll_rms", "aw_seat", "lift_off_s",
                                          "end_stop_hits_total", "rattlespace_max_pct")},
         "constraints": {"current_range_A": [model.current_min, model.current_max],

@@ -1,7 +1,7 @@
 """The clairvoyant bound (hil.bound): feasibility, optimality against feasible points of the same
 problem (fixed settings, sky-ra's own commands), determinism and independence of the start.
 
-Kept short: one 0.15 s window 3 s into iso-rough at 10 km/h, started from the model's state under
+Kept short: one 0.15 s window 1 s after the vehicle is on iso-rough at 10 km/h, started from the model's state under
 a fixed 1 A setting."""
 from __future__ import annotations
 
@@ -15,16 +15,20 @@ from hil import bound  # noqa: E402
 from hil.harness import RECORD_HZ, resolve_run, run_closed_loop  # noqa: E402
 from hil.record import read_bus_trace  # noqa: E402
 
-K0 = 300          # window start (control periods)
-N = 15            # window length (control periods)
+from plant_sim.params import load_vehicle  # noqa: E402
+from plant_sim.vehicle import drive_profile  # noqa: E402
+
 PERIOD = 0.01
+# window start: 1 s after both axles are on the track (the vehicle drives off from rest first)
+K0 = int(round((drive_profile(load_vehicle("nominal"), 10.0, True).on_track_s + 1.0) / PERIOD))
+N = 15            # window length (control periods)
 
 
 @pytest.fixture(scope="module")
 def problem():
     config = load_config(None)
     track, speed, _ = resolve_run("iso-rough", 10.0, None, 1)
-    plant = bound.make_plant(config, track, speed, 1, RECORD_HZ)
+    plant = bound.make_plant("nominal", track, speed, 1, RECORD_HZ)
     model = bound.linearise_plant(plant, PERIOD)
     fun = bound._Functions(model)
     road = bound.road_samples(plant, K0 + N + 1, model)
