@@ -561,11 +561,16 @@ class DeterministicASCWriter(can.ASCWriter):
         self._start_ms = math.floor(start_timestamp * 1000.0) / 1000.0
         self._header_date = datetime.datetime.fromtimestamp(self._start_ms)
         super().__init__(file, **kwargs)
+        # python-can has written the ASC header with the wall clock's date: the same header
+        # again, from the start of the file, with the log's start
+        self.file.seek(0)
+        self.file.truncate()
+        self.file.write(f"date {self._start_text()}\nbase hex  timestamps absolute\n"
+                        "internal events logged\n")
 
-    def _format_header_datetime(self, dt: datetime.datetime) -> str:
-        # python-can calls this for the 'date' line (with now()) and the trigger block (with
-        # the first timestamp): both are the log start here. The milliseconds are zero-padded
-        # (python-can 4.6 writes 2 ms as ".2", which its reader and CANoe take as 200 ms).
+    def _start_text(self) -> str:
+        # The milliseconds zero-padded (python-can 4.6 writes 2 ms as ".2", which its reader
+        # and CANoe take as 200 ms).
         dt = self._header_date
         return dt.strftime(f"%a %b %d %H:%M:%S.{dt.microsecond // 1000:03d} %Y")
 
@@ -573,7 +578,7 @@ class DeterministicASCWriter(can.ASCWriter):
         if not self.header_written:
             self.header_written = True
             self.started = self.last_timestamp = self._start_ms
-            self.file.write(f"Begin Triggerblock {self._format_header_datetime(self._header_date)}\n")
+            self.file.write(f"Begin Triggerblock {self._start_text()}\n")
             super().log_event("Start of measurement", self._start_ms)
         super().log_event(message, timestamp)
 

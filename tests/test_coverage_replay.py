@@ -396,8 +396,9 @@ def test_summary_reports_the_fault_flags_by_name(tmp_path, config):
 # ------------------------------------------------------------------------------------------
 def test_replay_uses_no_private_python_can_reader_names():
     source = open(rp.__file__, encoding="utf-8").read()
-    for name in ("_tail", "_parse_data", "_pos", "_extract_header"):
-        assert f"._{name[1:]}" not in source.replace("self.tail", ""), name
+    # the python-can reader and writer internals replay once used
+    for name in ("_tail", "_parse_data", "_pos", "_extract_header", "_format_header_datetime"):
+        assert f".{name}" not in source and f"def {name}" not in source, name
 
 
 def _message_fields(m: can.Message) -> tuple:
