@@ -97,7 +97,7 @@ def _compare_parser(sub) -> None:
 
 
 def _demo_parser(sub) -> None:
-    p = sub.add_parser("demo", help="passive vs sky-cg vs sky-ra on iso-rough 10 km/h and washboard-asym")
+    p = sub.add_parser("demo", help="passive, sky-cg, sky-ra, comfort-ra and the best fixed setting on iso-rough 10 km/h and washboard-asym")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--jobs", type=int, default=None)
     p.add_argument("--seed", type=int, default=1)

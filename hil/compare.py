@@ -28,11 +28,11 @@ from tqdm import tqdm
 from hil import report
 from hil.reference import TABLE_METRICS, load_reference, reference_value
 
-CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra")
+CONTROLLERS = ("passive", "passive-ride", "passive-handling", "sky-cg", "sky-ra", "comfort-ra")
 NOMINAL_VEHICLE = "nominal"
 ROBUSTNESS_VEHICLE = "mismatch"
 REFERENCE_CONTROLLERS = ("passive", "sky-cg", "sky-ra")   # what [T] tabulates
-SEMI_ACTIVE = ("sky-cg", "sky-ra")
+SEMI_ACTIVE = ("sky-cg", "sky-ra", "comfort-ra")
 # 0 ... 2 A by 0.25 A: the plant damper's whole range (plant_sim/data/damper.toml).
 FIXED_SWEEP_A = tuple(0.25 * k for k in range(9))
 BEST_FIXED = "best-fixed"
@@ -71,6 +71,8 @@ DEMO_CASES = ("iso-rough@10", "washboard-asym@10")
 # so each run scores the second half of its time on the track (its metrics.json says so).
 QUICK_DURATION_S = 6.0
 DEMO_DURATION_S = None  # the tracks' full length: the same runs as those cases of compare
+# The demo's best-fixed baseline: the damper's range in 0.5 A steps (the full compare sweeps 0.25 A).
+DEMO_FIXED_SWEEP_A = (0.0, 0.5, 1.0, 1.5, 2.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,6 +405,7 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict, m
     has_fixed = any(BEST_FIXED in runs for runs in results.values())
     if has_fixed:
         targets += best_fixed_targets(results)
+        targets += best_fixed_targets(results, "comfort-ra")
     md, table_data = comparison_tables(results, controllers)
     if has_fixed:
         md += "\n" + best_fixed_markdown(results)
@@ -478,15 +481,19 @@ def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | No
 
 
 def demo_table(results: dict[str, dict[str, dict]]) -> str:
+    """Per case, every controller (and the best fixed setting, when the sweep ran), with heave
+    against the passive damper and against the best fixed setting."""
     cols = [("heave_rms", None, "heave"), ("roll_rms", None, "roll"), ("pitch_rms", None, "pitch"),
             ("aw_seat", "z", "seat a_wz"), ("dtl_rms_max_kN", None, "DTL max kN"),
             ("lift_off", None, "lift-off"), ("rattlespace_max_pct", None, "rattle %")]
     lines = []
     for case, runs in results.items():
         lines.append(f"{case}")
-        lines.append(f"  {'controller':<17}" + "".join(f"{name:>11}" for _, _, name in cols) + f"{'heave/pass':>11}")
+        lines.append(f"  {'controller':<17}" + "".join(f"{name:>11}" for _, _, name in cols)
+                     + f"{'heave/pass':>11}{'heave/fixed':>12}")
         base = runs.get("passive", {}).get("heave_rms")
-        for k in CONTROLLERS:
+        fixed = runs.get(BEST_FIXED, {}).get("heave_rms")
+        for k in (*CONTROLLERS, BEST_FIXED):
             if k not in runs:
                 continue
             cells = []
@@ -495,21 +502,26 @@ def demo_table(results: dict[str, dict[str, dict]]) -> str:
                 v = v[axis] if axis else v
                 cells.append(f"{_fmt(v):>11}")
             cells.append(f"{_fmt(_ratio(runs[k]['heave_rms'], base), 3):>11}")
-            lines.append(f"  {k:<17}" + "".join(cells))
+            cells.append(f"{_fmt(_ratio(runs[k]['heave_rms'], fixed), 3):>12}")
+            name = f"{k} ({runs[k]['best_fixed_controller']})" if k == BEST_FIXED else k
+            lines.append(f"  {name:<17}" + "".join(cells))
         lines.append("")
     return "\n".join(lines)
 
 
 def run_demo(config, out_dir: Path, *, jobs: int | None = None, seed: int = 1) -> dict:
-    results = run_matrix(config, list(DEMO_CASES), CONTROLLERS, out_dir, duration_s=DEMO_DURATION_S,
+    fixed = fixed_controllers(DEMO_FIXED_SWEEP_A)
+    results = run_matrix(config, list(DEMO_CASES), CONTROLLERS + fixed, out_dir, duration_s=DEMO_DURATION_S,
                          seed=seed, jobs=jobs, desc="demo")
-    return demo_outputs(config, results, out_dir, seed)
+    add_best_fixed(results, fixed)
+    return demo_outputs(config, results, out_dir, seed, fixed_sweep=fixed)
 
 
-def demo_outputs(config, results, out_dir: Path, seed: int) -> dict:
-    meta = {"name": "demo", "title": "Demo: passive vs sky-cg vs sky-ra", "seed": seed,
-            "duration_note": "each track's full duration"}
-    result = _write_outputs(results, out_dir, config=config, controllers=CONTROLLERS, meta=meta)
+def demo_outputs(config, results, out_dir: Path, seed: int, fixed_sweep=()) -> dict:
+    meta = {"name": "demo", "title": "Demo: passive vs skyhook (CG, RA) vs comfort-ra vs the best fixed setting",
+            "seed": seed, "duration_note": "each track's full duration", "fixed_sweep": list(fixed_sweep)}
+    columns = CONTROLLERS + ((BEST_FIXED,) if fixed_sweep else ())
+    result = _write_outputs(results, out_dir, config=config, controllers=columns, meta=meta)
     table = demo_table(results) + "\n" + targets_markdown(result["targets"])
     (out_dir / "demo.txt").write_text(table + "\n", "utf-8")
     result["table"] = table

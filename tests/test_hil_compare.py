@@ -19,9 +19,10 @@ def _run(heave, roll=1.0, seat_z=1.0, lift=False):
 
 def _results(**over):
     rough = {"passive": _run(2.0, seat_z=2.0), "passive-ride": _run(1.5), "passive-handling": _run(1.8),
-             "sky-cg": _run(0.9, roll=1.1), "sky-ra": _run(0.9, roll=1.0, seat_z=0.9)}
+             "sky-cg": _run(0.9, roll=1.1), "sky-ra": _run(0.9, roll=1.0, seat_z=0.9),
+             "comfort-ra": _run(0.85, roll=1.0, seat_z=0.85)}
     wash = {"passive": _run(0.5), "passive-ride": _run(0.4), "passive-handling": _run(0.45),
-            "sky-cg": _run(0.1), "sky-ra": _run(0.1)}
+            "sky-cg": _run(0.1), "sky-ra": _run(0.1), "comfort-ra": _run(0.1)}
     res = {"iso-rough@10": rough, "washboard-asym@10": wash}
     for path, value in over.items():
         case, ctrl, key = path.split("__")
@@ -85,6 +86,19 @@ def test_demo_table_lists_every_controller_per_case():
     for name in compare.CONTROLLERS:
         assert name in text
     assert text.count("iso-rough@10") == 1
+
+
+def test_demo_table_rates_every_controller_against_the_best_fixed_setting():
+    results = copy.deepcopy(_results())
+    for case, heave in (("iso-rough@10", (1.2, 1.0, 1.1)), ("washboard-asym@10", (0.3, 0.2, 0.25))):
+        for current, h in zip((0.0, 0.5, 1.0), heave):
+            results[case][f"fixed:{current:g}"] = _run(h)
+    compare.add_best_fixed(results, ("fixed:0", "fixed:0.5", "fixed:1"))
+    text = compare.demo_table(results)
+    rough = text.split("washboard-asym@10")[0]
+    assert "best-fixed (fixed:0.5)" in rough
+    row = next(line for line in rough.splitlines() if line.strip().startswith("comfort-ra"))
+    assert row.split()[-1] == "0.85"          # 0.85 / 1.0: heave against the best fixed setting
 
 
 def test_robustness_table_puts_each_controller_on_both_vehicles():
