@@ -522,7 +522,8 @@ def demo_outputs(config, results, out_dir: Path, seed: int, fixed_sweep=()) -> d
             "seed": seed, "duration_note": "each track's full duration", "fixed_sweep": list(fixed_sweep)}
     columns = CONTROLLERS + ((BEST_FIXED,) if fixed_sweep else ())
     result = _write_outputs(results, out_dir, config=config, controllers=columns, meta=meta)
-    table = demo_table(results) + "\n" + targets_markdown(result["targets"])
+    # the targets of cases the demo does not run cannot be evaluated here: `compare` has them all
+    table = demo_table(results) + "\n" + targets_markdown([t for t in result["targets"] if t["value"] is not None])
     (out_dir / "demo.txt").write_text(table + "\n", "utf-8")
     result["table"] = table
     return result
