@@ -40,6 +40,7 @@ import pytest
 
 from firmware_py.codec import DAMPER_CMD, SUSP_STATUS, FrameDecoder
 from firmware_py.config import load_config
+from firmware_py.control.estimator import HEAVE_WARM_UP_S
 from firmware_py.runner import DemoScenario, ReceiveQueue, Runner, build_parser
 from firmware_py.types import ControllerState, ControlMode
 from hil import vcan_vm
@@ -248,6 +249,12 @@ def _summary_value(text: str, pattern: str) -> int:
     return int(match.group(1))
 
 
+def _sets_to_active(period: float) -> int:
+    """Sensor sets a fresh controller needs to be ACTIVE: its estimates' warm-up (INIT lasts until
+    the law is ready), with a margin of 20 sets."""
+    return round(HEAVE_WARM_UP_S / period) + 20
+
+
 @pytest.mark.socketcan
 @needs_vcan
 @pytest.mark.skipif(os.geteuid() != 0, reason="setting vcan0 down and up needs root")
@@ -264,7 +271,7 @@ def test_link_down_mid_run_reports_fault_bus_error_and_recovers_after_the_deboun
         ready.wait(pid, timeout_s=120.0)
         with _open_test_bus() as bus:
             plant = _LockstepSensors(bus, ControlMode.SKYHOOK_RA, period)
-            before = 40
+            before = _sets_to_active(period)
             plant.run_sets(before)
             assert plant.statuses[-1][1]["State"] == ControllerState.ACTIVE, plant.statuses[-1]
             # Set `before` stays partial: the controller closes it on silence (lockstep rule 3,
@@ -333,7 +340,8 @@ def test_interface_deleted_and_recreated_mid_run_is_reopened(tmp_path):
         ready.wait(pid, timeout_s=120.0)
         with _open_test_bus() as bus:
             plant = _LockstepSensors(bus, ControlMode.SKYHOOK_RA, period)
-            plant.run_sets(40)
+            before = _sets_to_active(period)
+            plant.run_sets(before)
             assert plant.statuses[-1][1]["State"] == ControllerState.ACTIVE, plant.statuses[-1]
         _ip("del", CHANNEL)
         time.sleep(2.5)          # > 2 reopen attempts while it is absent
@@ -341,7 +349,7 @@ def test_interface_deleted_and_recreated_mid_run_is_reopened(tmp_path):
         _ip("set", CHANNEL, "up")
         with _open_test_bus() as bus:
             plant2 = _LockstepSensors(bus, ControlMode.SKYHOOK_RA, period)
-            plant2.k = 41
+            plant2.k = before + 1
             # The controller's reader is on the old socket until its next reopen attempt: sets
             # sent before that are not heard (the controller closes none of them). Send until
             # commands come back, then through the debounce.
