@@ -513,9 +513,9 @@ class Runner:
             return
         try:
             state = self.bus.state
-        # python-can backends that cannot report a bus state raise NotImplementedError from
-        # the property: that is the backend's answer, not unfinished code here.
-        except (can.CanError, NotImplementedError, AttributeError, OSError) as exc:
+        # BusABC.state answers ACTIVE unless the backend knows better; a backend that asks its
+        # adapter and fails (a driver call, a closed device) raises a CanError or an OSError.
+        except (can.CanError, OSError) as exc:
             self._bus_state_pollable = False
             log.info("bus state not available from this backend (%s): not polled", exc)
             return

@@ -467,3 +467,24 @@ def test_bus_state_error_is_a_bus_error_polled_at_a_low_rate(config):
     assert r.bus_state_errors == 1 and sum(r.core.stats.bus_errors.values()) == 1
     r.core.cycle(trigger.next_cycle_time)
     assert r.core.state.name == "SAFE" and "bus state ERROR" in r.core.transitions[-1].cause
+
+
+class _StatelessBus:
+    """A backend whose adapter cannot be asked for its state."""
+    def __init__(self):
+        self.asked = 0
+
+    @property
+    def state(self):
+        self.asked += 1
+        raise can.CanOperationError("status query failed")
+
+
+def test_a_backend_that_cannot_report_its_state_is_asked_once_and_is_no_bus_error(config):
+    r = _runner(config, f"deploy-{uuid.uuid4().hex}", listen_only=False)
+    bus = _StatelessBus()
+    r.bus = bus
+    for k in range(3):
+        r.poll_bus_state(100.0 + k * runner.BUS_STATE_POLL_S)
+    assert bus.asked == 1
+    assert r.bus_state_errors == 0 and not r.core.stats.bus_errors
