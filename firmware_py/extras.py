@@ -21,6 +21,7 @@ EXTRA_OF_MODULE = {
     "rich": "monitor",
     "msgpack": "udp",
     "asammdf": "mf4",
+    "dask": "fleet", "distributed": "fleet",
 }
 
 

@@ -18,7 +18,8 @@ from firmware_py import extras
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))
 LEAN_BASE = {"python-can", "cantools", "autosar-e2e", "numpy"}
-HEAVY = ("numba", "llvmlite", "scipy", "matplotlib", "tqdm", "rich", "msgpack", "asammdf")
+HEAVY = ("numba", "llvmlite", "scipy", "matplotlib", "tqdm", "rich", "msgpack", "asammdf", "dask",
+         "distributed")
 
 
 def _name(requirement: str) -> str:
@@ -41,7 +42,7 @@ def test_every_optional_module_is_in_the_extra_the_error_names():
         assert module in {_name(r) for r in optional[extra]}, (module, extra)
     # the test command installs every extra the tests import
     test_extra = " ".join(optional["test"])
-    for extra in ("sim", "monitor", "udp"):
+    for extra in ("sim", "monitor", "udp", "fleet"):
         assert extra in test_extra
 
 
