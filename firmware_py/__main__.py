@@ -13,6 +13,7 @@ VERBS = {
     "config": ("firmware_py.config_cli", "print the effective, validated configuration"),
     "rcmap": ("firmware_py.kinematics.cli", "build, check or plot the roll-centre map"),
     "replay": ("firmware_py.replay", "replay a recorded CAN log through the controller"),
+    "replay-batch": ("firmware_py.fleet", "replay many logs on a process pool or Dask cluster"),
     "monitor": ("firmware_py.monitor", "live terminal view of the controller on a bus"),
     "service": ("firmware_py.service", "print or install the systemd unit"),
     "calibrate-damper": ("firmware_py.damper_calibration", "fit the damper map to a damper dyno CSV"),
