@@ -67,8 +67,12 @@ def _run_parser(sub) -> None:
                    help="bus channel (default: a private virtual channel, the udp_multicast "
                         "default group, or vcan0 for socketcan)")
     p.add_argument("--realtime", action="store_true",
-                   help="separate processes only: controller on its clock trigger at 100 Hz "
-                        "wall time, plant in real time (default: lockstep on frames)")
+                   help="separate processes only: controller on a wall-clock trigger (--trigger), "
+                        "plant in real time (default: lockstep on frames)")
+    p.add_argument("--trigger", choices=("clock", "sensor"), default=None,
+                   help="with --realtime: the controller process's cycle trigger, clock (its own "
+                        "100 Hz grid, the default) or sensor (on the complete sensor set, the clock "
+                        "deadline as fallback)")
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
     p.add_argument("--fault", action="append", default=[], metavar="KIND@T[+DURATION]",
                    help="inject a fault (repeatable): between plant and controller on the virtual "
@@ -183,6 +187,10 @@ def _dispatch(argv: list[str]) -> int:
                   "(python -m plant_sim tracks lists them)", file=sys.stderr)
             return 2
         tap, process_faults = None, []
+        if args.trigger is not None and not args.realtime:
+            print(f"error: --trigger {args.trigger} paces the controller on the wall clock: add "
+                  "--realtime (a lockstep run follows the plant's frames)", file=sys.stderr)
+            return 2
         if args.join_at is not None and not (args.join_at > 0.0 and args.join_at < float("inf")):
             print(f"error: --join-at {args.join_at:g}: give a simulation time > 0 s", file=sys.stderr)
             return 2
@@ -214,7 +222,7 @@ def _dispatch(argv: list[str]) -> int:
                                       args.seed, bus=args.bus, channel=args.channel,
                                       realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
                                       tap=tap, process_faults=process_faults, vehicle=args.vehicle,
-                                      join_at_s=args.join_at)
+                                      join_at_s=args.join_at, trigger=args.trigger or "clock")
         except OSError as exc:
             return _bus_or_io_error(exc, args)
         print(json.dumps(_headline(metrics), indent=1))

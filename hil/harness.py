@@ -231,7 +231,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                     channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
                     out_dir: Path | str, tap: Tap | None = None, process_faults=(),
                     write_report: bool = True, vehicle: str = "nominal", start_at_rest: bool = True,
-                    join_at_s: float | None = None) -> dict:
+                    join_at_s: float | None = None, trigger: str = "clock") -> dict:
     """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
     faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
     processes (``hil.faults.process_faults``). ``config`` is the controller's; the plant is the
@@ -241,7 +241,9 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     the track. ``join_at_s``: the controller starts only at that simulation time, while the
     vehicle already drives. ``process_faults`` (``kill-restart``) on the virtual bus drop the
     in-process controller at the onset (no fail-safe frame, as a crash) and start a fresh one at
-    the end. Virtual bus: the plant's truth is written to ``out_dir/truth.npz`` (``hil.truth``)."""
+    the end. Virtual bus: the plant's truth is written to ``out_dir/truth.npz`` (``hil.truth``).
+    ``trigger``: the controller process's trigger in a ``realtime`` run (``clock`` or ``sensor``);
+    lockstep and virtual runs always follow the frames."""
     from plant_sim.params import load_vehicle  # noqa: PLC0415
     from plant_sim.vehicle import drive_profile  # noqa: PLC0415
     check_controller(controller)
@@ -286,7 +288,8 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                                                    bus=bus, channel=channel, realtime=realtime,
                                                    log_path=log_path, out_dir=out_dir,
                                                    faults=process_faults, vehicle=str(vehicle),
-                                                   start_at_rest=start_at_rest, join_at_s=join_at_s)
+                                                   start_at_rest=start_at_rest, join_at_s=join_at_s,
+                                                   trigger=trigger)
         timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES if realtime else TIMING_BASIS_PROCESSES_LOCKSTEP}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(processes.pop("wallclock"), indent=1), "utf-8")
         lockstep = {"processes": processes}

@@ -1,6 +1,6 @@
 """Plant and controller as separate processes on a real bus (udp_multicast or socketcan).
 
-    python -m firmware_py run --interface BUS --channel CH --mode M --trigger lockstep|clock
+    python -m firmware_py run --interface BUS --channel CH --mode M --trigger lockstep|clock|sensor
         --log DIR/controller.log
     python -m plant_sim run --interface BUS --channel CH --track T ... --lockstep|--realtime
         --metrics-out DIR/plant.npz
@@ -16,7 +16,8 @@ another common time base:
   (tests/test_hil_processes.py). This process's listener counts the sets the same way and writes
   ``can.log`` in simulation time (comparable to a virtual run); the wall-clock round trip from
   each set's first frame to its DAMPER_CMD goes to ``timing_wallclock.json``.
-- ``--realtime``: the wall clock. Plant paced by it, controller on its clock trigger; ``can.log``
+- ``--realtime``: the wall clock. Plant paced by it, controller on its clock trigger (or, with
+  ``trigger="sensor"``, on the complete sensor set with the clock deadline as fallback); ``can.log``
   holds this process's receive times; lateness and overruns come from SUSP_STATUS, the plant's
   own send lateness from its run statistics.
 
@@ -53,9 +54,11 @@ from firmware_py.lockstep import SET_ORDER, SensorSetClock
 from hil.record import RunRecord
 
 DEFAULT_CHANNELS = {"udp_multicast": "239.74.163.2", "socketcan": "vcan0"}
-PLANT_DAMPER = {"sky-cg": "semi-active", "sky-ra": "semi-active", "passive": "passive",
-                "passive-ride": "passive-ride", "passive-handling": "passive-handling"}
-MODE_REQ = {"sky-cg": "SKYHOOK_CG", "sky-ra": "SKYHOOK_RA"}
+PLANT_DAMPER = {"sky-cg": "semi-active", "sky-ra": "semi-active", "comfort-ra": "semi-active",
+                "passive": "passive", "passive-ride": "passive-ride", "passive-handling": "passive-handling"}
+MODE_REQ = {"sky-cg": "SKYHOOK_CG", "sky-ra": "SKYHOOK_RA", "comfort-ra": "COMFORT_RA"}
+# What a real-time run's controller process may pace on (a lockstep run always follows the sets).
+REALTIME_TRIGGERS = ("clock", "sensor")
 # Generous: under qemu emulation (hil.vcan_vm) importing python-can and the controller takes tens
 # of seconds; on an ordinary host it is about one.
 READY_TIMEOUT_S = 180.0
@@ -295,13 +298,17 @@ class _KillRestart(threading.Thread):
 def run_separate_processes(config, controller: str, track: str, speed_kmh: float, duration_s: float,
                            seed: int, *, bus: str, channel: str | None, realtime: bool,
                            log_path: Path, out_dir: Path, faults=(), vehicle: str = "nominal",
-                           start_at_rest: bool = True, join_at_s: float | None = None) -> tuple[RunRecord, dict]:
+                           start_at_rest: bool = True, join_at_s: float | None = None,
+                           trigger: str = "clock") -> tuple[RunRecord, dict]:
     """One run; returns the plant's record and what the processes reported (``info``; its
     ``wallclock`` part holds the figures that differ from run to run). ``faults``: FaultSpecs of
     the kinds that act on processes (``kill-restart``); their events are ``info["kill_restart"]``.
     ``join_at_s``: the controller process is started only once the plant's simulation time has
     reached it (``info["join"]``: when it was started; its READY takes some wall time, during
-    which the plant paces on without it)."""
+    which the plant paces on without it). ``trigger``: the controller's in a ``realtime`` run
+    (``clock`` or ``sensor``); a lockstep run always uses the lockstep trigger."""
+    if trigger not in REALTIME_TRIGGERS:
+        raise ValueError(f"trigger {trigger!r}: give one of {', '.join(REALTIME_TRIGGERS)}")
     channel = channel or DEFAULT_CHANNELS[bus]
     npz_path = out_dir / "plant.npz"
     config_args = ["--config", config.source] if config.source != "<defaults>" else []
@@ -322,7 +329,7 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     if active:
         plant_cmd += ["--mode-req", MODE_REQ[controller]]
     ctrl_cmd = [sys.executable, "-m", "firmware_py", "run", "--interface", bus, "--channel", channel,
-                "--mode", controller, "--trigger", "clock" if realtime else "lockstep", "-q", *config_args]
+                "--mode", controller, "--trigger", trigger if realtime else "lockstep", "-q", *config_args]
 
     set_clock = None if realtime else SensorSetClock(config.runtime.period_s, config.plant.sensor_phase_s)
     listener_bus = open_listener_bus(bus, channel, config.bus.receive_buffer_bytes)
@@ -330,7 +337,8 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     notifier = can.Notifier(listener_bus, [listener], timeout=0.05)
     controllers = None
     kill_restart = None
-    info: dict = {"bus": bus, "channel": channel, "pacing": "realtime" if realtime else "lockstep"}
+    info: dict = {"bus": bus, "channel": channel, "pacing": "realtime" if realtime else "lockstep",
+                  "trigger": trigger if realtime else "lockstep"}
     wall: dict = {"note": "wall-clock figures of this run (not reproducible; kept out of metrics.json)"}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     plant_timeout = READY_TIMEOUT_S * (1 + len(faults) + (join_at_s is not None)) + (duration_s * 50.0 if not realtime else duration_s + 10.0)

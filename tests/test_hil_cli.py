@@ -52,3 +52,12 @@ def test_run_on_the_mismatched_vehicle_says_so(tmp_path, capsys):
     assert metrics["vehicle"] == "mismatch"
     # the heavier vehicle on the softer tires loads them more
     assert metrics["tire_static_kN"]["fl"] > 27.0 * 1.1
+
+
+def test_a_trigger_without_realtime_is_one_line_and_exit_2(tmp_path, capsys):
+    code = cli.main(["run", "--controller", "sky-ra", "--track", "iso-smooth", "--bus", "udp_multicast",
+                 "--trigger", "sensor", "--out", str(tmp_path / "x")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--realtime" in err[0]
+    assert not (tmp_path / "x").exists()

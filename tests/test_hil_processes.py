@@ -252,3 +252,33 @@ def test_metrics_json_is_complete(runs):
     assert 0.0 < on_disk["timing"]["sensor_to_command_latency_ms_p99"] < 10.0
     wall = json.loads((out / "timing_wallclock.json").read_text())
     assert wall["set_to_command_round_trip_ms"]["sets"] == round(on_disk["simulated_s"] / P)
+
+
+def test_a_realtime_run_hands_its_trigger_to_the_controller_process(tmp_path):
+    """``hil run --realtime --trigger sensor``: the controller process runs the sensor trigger
+    (its command line and its summary say so) and comfort-ra's mode request reaches the plant.
+    Nothing here depends on how the wall clock went."""
+    from hil.harness import run_closed_loop
+    group = private_multicast_group(75)
+    reason = multicast_usable(group)
+    if reason:
+        pytest.skip(reason)
+    metrics = run_closed_loop(load_config(), "comfort-ra", TRACK, SPEED, 1.0, SEED, bus="udp_multicast",
+                              channel=group, realtime=True, trigger="sensor", out_dir=tmp_path,
+                              write_report=False)
+    assert metrics["processes"]["trigger"] == "sensor" and metrics["processes"]["pacing"] == "realtime"
+    commands = (tmp_path / "processes.log").read_text("utf-8").splitlines()
+    controller = next(line for line in commands if "-m firmware_py run" in line)
+    plant = next(line for line in commands if "-m plant_sim run" in line)
+    assert "--trigger sensor" in controller and "--mode comfort-ra" in controller
+    assert "--mode-req COMFORT_RA" in plant and "--realtime" in plant
+    assert any(line.startswith("trigger:    sensor-synchronous") for line in commands)
+    assert _frames(tmp_path / "can.log", {DAMPER_CMD})
+
+
+def test_the_trigger_of_a_run_is_clock_or_sensor(tmp_path):
+    from hil.processes import run_separate_processes
+    with pytest.raises(ValueError, match="trigger"):
+        run_separate_processes(load_config(), "sky-ra", TRACK, SPEED, 1.0, SEED, bus="udp_multicast",
+                               channel=None, realtime=False, log_path=tmp_path / "can.log",
+                               out_dir=tmp_path, trigger="lockstep")
