@@ -190,7 +190,7 @@ def run_metrics(record, trace, *, controller: str, track: str, speed_kmh: float,
           for i in range(4)]
     hits = [count_rising_edges(record.end_stop_contact[w, i]) for i in range(4)]
 
-    timing = _timing(trace, t_start, timing_basis, cycle_lateness_s, overruns)
+    timing = _timing(trace, t_start, t_end, timing_basis, cycle_lateness_s, overruns)
     # The state reported last before the window holds into it.
     first = max(0, int(np.searchsorted(trace.status_t, t_start, side="right")) - 1)
     states_t = trace.status_t[first:]
@@ -246,8 +246,10 @@ def run_metrics(record, trace, *, controller: str, track: str, speed_kmh: float,
     return _sig_tree(m)
 
 
-def _timing(trace, t_start: float, basis: str, cycle_lateness_s, overruns) -> dict:
-    keep = trace.cmd_t >= t_start
+def _timing(trace, t_start: float, t_end: float, basis: str, cycle_lateness_s, overruns) -> dict:
+    # Commands of the evaluated window only: a real-time controller keeps commanding after the
+    # plant's last sensor frame until it is stopped, and those ages are no latency.
+    keep = (trace.cmd_t >= t_start) & (trace.cmd_t < t_end)
     sensor_all = np.concatenate(list(trace.sensor_t.values())) if trace.sensor_t else np.zeros(0)
     latency = sensor_to_command_latency_s(sensor_all, trace.cmd_t[keep]) * 1000.0
     if cycle_lateness_s is not None:
@@ -263,6 +265,7 @@ def _timing(trace, t_start: float, basis: str, cycle_lateness_s, overruns) -> di
         "lateness_ms_p99": percentile(late_ms, 99),
         "lateness_ms_max": max(late_ms) if late_ms else None,
         "overruns": overruns,
+        "sensor_to_command_latency_ms_p50": percentile(latency, 50),
         "sensor_to_command_latency_ms_p99": percentile(latency, 99),
         "sensor_to_command_latency_ms_max": float(latency.max()) if latency.size else None,
     }
