@@ -181,6 +181,15 @@ class LoggingConfig:
 
 
 @dataclass(frozen=True)
+class EstimatorConfig:
+    state_file: str = spec(doc="the estimates' learnt state kept across restarts (JSON); "
+                           "empty = none; run --state-file overrides")
+    state_write_interval_s: float = spec(0.1, 3600.0)
+    state_max_age_s: float = spec(0.0, 1e9)
+    heave_offset_max_m_per_s2: float = spec(0.0, 10.0, doc="a stored offset beyond this is ignored")
+
+
+@dataclass(frozen=True)
 class PlantConfig:
     step_hz: float = spec(500.0, 100_000.0)
     strut_noise_mm: float = spec(0.0, 10.0)
@@ -213,6 +222,7 @@ class Config:
     runtime: RuntimeConfig
     bus: BusConfig
     logging: LoggingConfig
+    estimator: EstimatorConfig
     plant: PlantConfig
     geometry: Any = None
     source: str = "<defaults>"

@@ -100,6 +100,7 @@ from firmware_py.bus_session import (BUS_REOPEN_INTERVAL_S, RECEIVE_BACKOFF_MAX_
                                      ReceiveThreadCrashed, device_gone)
 from firmware_py.codec import FrameEncoder, load_database
 from firmware_py.config import load_config
+from firmware_py.learnt_state import LearntStateFile, LearntStateKeeper
 from firmware_py.runtime import ControllerCore
 from firmware_py.scheduler import (ClockTrigger, FrameTrigger, apply_realtime,
                                    leave_stop_signals_to_main_thread, lock_memory, receive_priority,
@@ -346,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rotate the frame log at N bytes (overrides logging.rotate_max_bytes)")
     p.add_argument("--status-file", metavar="PATH",
                    help="the process's health (frame log, bus, state) as JSON, once a second")
+    p.add_argument("--state-file", metavar="PATH",
+                   help="keep the estimates' learnt state (accelerometer offset) in PATH across restarts "
+                        "(overrides estimator.state_file; '' = none)")
     p.add_argument("--lock-memory", action="store_true",
                    help="mlockall: keep every page in RAM (needs CAP_IPC_LOCK or LimitMEMLOCK)")
     p.add_argument("-v", "--verbose", action="count", default=0)
@@ -398,6 +402,7 @@ class Runner:
         self.sidecar_error: str | None = None
         self.sensor_lateness_max_s = 0.0
         self._last_cycle_t = -math.inf
+        self.learnt_state: LearntStateKeeper | None = None
 
     # -- the session's parts, as the loops and the tests see them ------------------------------
     @property
@@ -564,6 +569,7 @@ class Runner:
         args, config = self.args, self.config
         mode = ControlMode.from_cli(args.mode) if args.mode else None
         self.core = ControllerCore(config, mode)
+        self._restore_learnt_state()
         self.spec = spec = resolve_bus_spec(config, args.interface, args.channel)
         stamp = ((lambda msg: time.monotonic()) if args.trigger in MONOTONIC_TRIGGERS
                  else (lambda msg: msg.timestamp))
@@ -624,6 +630,7 @@ class Runner:
                 code = EXIT_CRASH
             finally:
                 self.send_fail_safe(self.stop_reason or "duration")
+                self._close_learnt_state()
         finally:
             if self.notifier is not None:
                 self.notifier.stopping()
@@ -644,6 +651,34 @@ class Runner:
         print(self.summary(duration, drops, scenario))
         return code
 
+    def _restore_learnt_state(self) -> None:
+        """The state file (``firmware_py.learnt_state``): read before the first cycle; a file that
+        is absent, damaged, stale or implausible leaves the zero prior (with one warning)."""
+        path = getattr(self.args, "state_file", None)
+        if path is None:
+            path = self.config.estimator.state_file
+        if not path:
+            return
+        self.learnt_state = LearntStateKeeper(LearntStateFile.from_config(self.config, path),
+                                              self.config.estimator.state_write_interval_s)
+        self.learnt_state.restore(self.core.control_law)
+
+    def keep_learnt_state(self, now_mono: float) -> None:
+        """After a cycle: the periodic write of the learnt state, handed to its thread."""
+        if self.learnt_state is not None:
+            self.learnt_state.poll(now_mono, self.core.control_law)
+
+    def _close_learnt_state(self) -> None:
+        # Every way out of the loop, after the fail-safe frames: the last learnt state (at most 1 s
+        # for the disk). A failure is counted, never a reason to fail the exit.
+        if self.learnt_state is None:
+            return
+        try:
+            self.learnt_state.close(self.core.control_law)
+        except Exception as exc:  # noqa: BLE001 - the exit path goes on whatever the law raises
+            log.error("learnt state not written at exit: %r", exc,
+                      extra={"fields": {"event": "learnt_state_write_failed", "error": repr(exc)}})
+
     def health(self) -> dict:
         """What ``--status-file`` writes; reads only scalars the loop updates (another thread)."""
         core, stats = self.core, self.core.stats
@@ -657,6 +692,7 @@ class Runner:
                 "logs": [{"name": x.name, "written": x.written, "write_failures": x.write_failures,
                           "dropped": x.dropped, "last_error": x.last_error} for x in self.session.logs],
                 "startup_report_error": self.sidecar_error,
+                "learnt_state": self.learnt_state.status() if self.learnt_state is not None else None,
                 "trigger": (self.trigger.status() if isinstance(self.trigger, SensorTrigger)
                             else None)}
 
@@ -677,6 +713,7 @@ class Runner:
             config, {"interface": spec.interface, "channel": spec.channel,
                      "bitrate": config.bus.bitrate, "source": spec.source}, rt_info)
         report["logging"] = startup.logging_info(self.args.log, config.logging)
+        report["learnt_state"] = self.learnt_state.status() if self.learnt_state is not None else None
         if self.args.log:
             try:
                 startup.write_sidecar(report, self.args.log)
@@ -721,6 +758,7 @@ class Runner:
                 self.send(frames, time.time())
                 self.poll_bus_state(time.monotonic())
                 self.maybe_reopen_bus(time.monotonic())
+                self.keep_learnt_state(time.monotonic())
                 if end is not None and t_cycle >= end - 1e-9:
                     break
         finally:
@@ -794,6 +832,7 @@ class Runner:
         self.send(frames, time.time())
         self.poll_bus_state(time.monotonic())
         self.maybe_reopen_bus(time.monotonic())
+        self.keep_learnt_state(time.monotonic())
         return True
 
     def _run_frame(self, receiver: ReceiveQueue, t_start_wall: float) -> None:
@@ -820,6 +859,8 @@ class Runner:
         self.watchdog.poll()
         self.poll_bus_state(time.monotonic())
         self.maybe_reopen_bus(time.monotonic())
+        if results:
+            self.keep_learnt_state(time.monotonic())
 
     def _run_lockstep(self, receiver: ReceiveQueue) -> None:
         from firmware_py.lockstep import LockstepTrigger  # noqa: PLC0415

@@ -41,6 +41,8 @@ DEFAULT_CONFIG_PATH = "/etc/susp-controller/config.toml"
 DEFAULT_LOG_PATH = "/var/log/susp-controller/can.log"
 # RuntimeDirectory= of the unit: a tmpfs, writable when the log disk is full.
 STATUS_FILE_PATH = "/run/susp-controller/status.json"
+# StateDirectory= of the unit: survives restarts and reboots (the learnt state, estimator.state_file).
+LEARNT_STATE_PATH = "/var/lib/susp-controller/learnt-state.json"
 # 1 s: a hundred 10 ms cycles; the loop watchdog withholds pings after ten missed cycles, so a
 # stalled loop is restarted within about a second while scheduling noise never trips it.
 DEFAULT_WATCHDOG_S = 1.0
@@ -128,6 +130,8 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
         args += ["--log-rotate-bytes", str(DEFAULT_SERVICE_ROTATE_BYTES)]
     # LimitMEMLOCK=infinity in the unit lets the runner lock its memory (mlockall).
     args += ["--lock-memory", "--status-file", STATUS_FILE_PATH]
+    if not config.estimator.state_file:
+        args += ["--state-file", LEARNT_STATE_PATH]
     fields = {
         "CHANNEL": f"{bus.interface}:{bus.channel}",
         "BUS_DEPENDENCY_LINES": bus_lines,

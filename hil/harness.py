@@ -366,8 +366,11 @@ def controller_lifetimes(join_at_s: float | None = None, restarts=()) -> list[tu
 
 def _run_virtual(config, controller: str, track_obj, speed: float, duration: float, seed: int,
                  channel: str | None, log_path: Path, tap: Tap | None, vehicle, start_at_rest: bool = True, *,
-                 lifetimes=((0.0, math.inf),), truth=None, on_cycle=None):
+                 lifetimes=((0.0, math.inf),), truth=None, on_cycle=None, learnt_state=None):
     """``lifetimes``: see ``controller_lifetimes`` (frames reach no controller outside them);
+    ``learnt_state``: a ``firmware_py.learnt_state.LearntStateKeeper`` (synchronous) every
+    controller instance starts from and writes to as the runtime does (a killed one leaves what
+    its last periodic write left; the end of the drive is a clean stop with its final write);
     ``truth``: a ``hil.truth.TruthRecorder`` sampled every control period; ``on_cycle(t, core)``
     after every controller cycle (in-process probes of the controller, e.g. its estimates)."""
     from firmware_py.runtime import ControllerCore  # noqa: PLC0415
@@ -418,6 +421,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
         for t_cycle, frames in cycles:
             if on_cycle is not None:
                 on_cycle(t_cycle, core)
+            if learnt_state is not None:
+                learnt_state.poll(t_cycle, core.control_law)
             lateness.append(0.0)
             for frame_id, data in frames:
                 msg = _message(frame_id, data, t_cycle)
@@ -447,6 +452,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
             if trigger is None and pending_lifetimes and t_cycle >= pending_lifetimes[0][0] - 1e-9:
                 alive_until = pending_lifetimes.pop(0)[1]
                 core = ControllerCore(config, mode=mode)
+                if learnt_state is not None:
+                    learnt_state.restore(core.control_law)
                 trigger = FrameTrigger(core, period)
                 controller_events.append(("started", t_cycle))
             for msg in plant.sensor_frames(t_cycle):
@@ -466,6 +473,8 @@ def _run_virtual(config, controller: str, track_obj, speed: float, duration: flo
                     send_cycles(cycles)
                 deliver_to_plant(t_next)
         plant.advance(n_steps * period)
+        if learnt_state is not None and core is not None:
+            learnt_state.close(core.control_law)
     finally:
         writer.stop()
         plant_bus.shutdown()

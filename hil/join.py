@@ -1,7 +1,8 @@
 """Join while driving: a controller that starts (or is restarted) while the vehicle already drives
-a rough road, against one that ran all along, both scored against the plant's truth.
+a road, against one that ran all along, both scored against the plant's truth.
 
-``python -m hil join [--track iso-rough] [--seed 1] [--join 6 --join 11 --join 16] [--out DIR]``
+``python -m hil join [--track iso-rough] [--speed-kmh V] [--seed 1] [--join 6 --join 11 --join 16]
+[--restart-gap G] [--learnt-state] [--out DIR]``
 runs, in the in-process lockstep harness (virtual bus, real frames, the project's own plant):
 
 - the uninterrupted drive (the controller from t = 0);
@@ -22,6 +23,14 @@ compared with what was ideal on its own trajectory.
   motion scores 0.
 - ``heave_error_rms``: RMS of the controller's heave-velocity estimate (an in-process probe of
   its control law) minus the true CG heave velocity; ``heave_rms``: RMS of the latter.
+
+``--learnt-state`` adds the drives with a state file (``firmware_py.learnt_state``, as the runtime
+with ``--state-file``): ``join_stored`` starts at T from the file a previous trip (20 s on another
+stretch of the road, seed + 1000) left at its clean stop; with ``--restart-gap``,
+``restart_stored`` (the first controller starts from that file and writes periodically; the
+restarted one reads what its last periodic write left: a kill, not a clean stop) and
+``restart_own_writes`` (no previous trip: only the killed controller's own writes).
+``--learnt-state-only`` leaves out the drives without a file. Results: docs/results/join.md.
 
 The result (``join.json``) lists every drive's figures and, per join, the differences to the
 uninterrupted drive in the same window.
@@ -44,6 +53,9 @@ from hil.truth import TruthRecorder, ideal_skyhook_decision
 DEFAULT_JOINS_S = (6.0, 11.0, 16.0)
 DEFAULT_DELAY_S = 2.0
 DEFAULT_WINDOW_S = 4.0
+# --learnt-state: the previous trip that leaves the state file (another stretch of the same road).
+PREVIOUS_TRIP_S = 20.0
+PREVIOUS_TRIP_SEED = 1000
 
 
 @dataclass
@@ -53,14 +65,21 @@ class Drive:
     cycle_t: np.ndarray          # controller cycle times, s
     heave_estimate: np.ndarray   # the law's heave velocity estimate after each cycle, m/s (NaN: no law)
     state: np.ndarray            # ControllerState value after each cycle
+    restored_offset: float | None = None   # the last controller instance's stored heave offset, m/s2
 
 
 def drive(config, *, track: str = "iso-rough", speed_kmh: float | None = None, duration_s: float = 24.0,
           seed: int = 1, controller: str = "sky-ra", join_at_s: float | None = None, restarts=(),
-          vehicle: str = "nominal") -> Drive:
+          vehicle: str = "nominal", learnt_state_path: Path | None = None) -> Drive:
     """One closed-loop drive in the lockstep harness (frames on a private virtual bus);
-    ``vehicle``: the plant's vehicle as built (a ``plant_sim.params`` preset or TOML file)."""
+    ``vehicle``: the plant's vehicle as built (a ``plant_sim.params`` preset or TOML file);
+    ``learnt_state_path``: the state file every controller instance of the drive starts from and
+    writes to, as the runtime with ``--state-file`` (``firmware_py.learnt_state``)."""
+    from firmware_py.learnt_state import LearntStateFile, LearntStateKeeper  # noqa: PLC0415
     from plant_sim.params import load_vehicle  # noqa: PLC0415
+    keeper = None if learnt_state_path is None else LearntStateKeeper(
+        LearntStateFile.from_config(config, learnt_state_path), config.estimator.state_write_interval_s,
+        background=False)
     track_obj, speed, duration = resolve_run(track, speed_kmh, duration_s, seed)
     period = float(config.runtime.period_s)
     truth = TruthRecorder(period)
@@ -79,8 +98,10 @@ def drive(config, *, track: str = "iso-rough", speed_kmh: float | None = None, d
         # time lies on the rough road.
         _run_virtual(config, controller, track_obj, speed, duration, seed, None, Path(tmp) / "can.log", None,
                      load_vehicle(vehicle), False,
-                     lifetimes=controller_lifetimes(join_at_s, restarts), truth=truth, on_cycle=probe)
-    return Drive(truth.arrays(), np.asarray(cycle_t), np.asarray(heave), np.asarray(state, int))
+                     lifetimes=controller_lifetimes(join_at_s, restarts), truth=truth, on_cycle=probe,
+                     learnt_state=keeper)
+    restored = None if keeper is None or keeper.restored is None else keeper.restored.heave_accel_offset_m_per_s2
+    return Drive(truth.arrays(), np.asarray(cycle_t), np.asarray(heave), np.asarray(state, int), restored)
 
 
 def score(run: Drive, t0_s: float, t1_s: float) -> dict:
@@ -118,9 +139,21 @@ def first_active_s(run: Drive, after_s: float) -> float | None:
     return float(run.cycle_t[hits[0]]) if hits.size else None
 
 
+def previous_trip(config, state_path: Path, *, track: str, speed_kmh: float | None, seed: int,
+                  controller: str = "sky-ra") -> dict:
+    """A previous trip of the same vehicle (another stretch of the road: seed + 1000), ended by a
+    clean stop: its final write leaves ``state_path``. Returns that file's content."""
+    drive(config, track=track, speed_kmh=speed_kmh, duration_s=PREVIOUS_TRIP_S, seed=seed + PREVIOUS_TRIP_SEED,
+          controller=controller, learnt_state_path=state_path)
+    return json.loads(state_path.read_text("utf-8"))
+
+
 def join_experiment(config, *, track: str = "iso-rough", speed_kmh: float | None = None, seed: int = 1,
                     joins_s=DEFAULT_JOINS_S, delay_s: float = DEFAULT_DELAY_S, window_s: float = DEFAULT_WINDOW_S,
-                    restart_gap_s: float | None = None, controller: str = "sky-ra") -> dict:
+                    restart_gap_s: float | None = None, controller: str = "sky-ra",
+                    learnt_state: bool = False, cold: bool = True) -> dict:
+    """``learnt_state``: also the drives with a state file (module docstring); ``cold``: the
+    drives without one."""
     joins = sorted(float(j) for j in joins_s)
     if not joins or joins[0] <= 0.0:
         raise ValueError("join times must be > 0 s (the controller joins a vehicle already driving)")
@@ -128,27 +161,44 @@ def join_experiment(config, *, track: str = "iso-rough", speed_kmh: float | None
     common = {"track": track, "speed_kmh": speed_kmh, "duration_s": duration, "seed": seed,
               "controller": controller}
     base = drive(config, **common)
-    result = {"track": track, "seed": seed, "controller": controller, "delay_s": delay_s,
+    result = {"track": track, "speed_kmh": speed_kmh, "seed": seed, "controller": controller, "delay_s": delay_s,
               "window_s": window_s, "joins": []}
-    scenarios = [("join", None)] + ([("restart", float(restart_gap_s))] if restart_gap_s is not None else [])
-    for join in joins:
-        t0, t1 = join + delay_s, join + delay_s + window_s
-        entry = {"join_s": join, "uninterrupted": score(base, t0, t1)}
-        for name, gap in scenarios:
-            if gap is None:
-                run = drive(config, join_at_s=join, **common)
-            else:
-                run = drive(config, restarts=[(join - gap, join)], **common)
-            figures = score(run, t0, t1)
-            active = first_active_s(run, join)
-            figures["active_after_s"] = None if active is None else round(active - join, 6)
-            figures["decision_correlation_minus_uninterrupted"] = (
-                figures["decision_correlation"] - entry["uninterrupted"]["decision_correlation"])
-            if figures["heave_error_rms"] is not None and entry["uninterrupted"]["heave_error_rms"]:
-                figures["heave_error_ratio_to_uninterrupted"] = (
-                    figures["heave_error_rms"] / entry["uninterrupted"]["heave_error_rms"])
-            entry[name] = figures
-        result["joins"].append(entry)
+    gap = None if restart_gap_s is None else float(restart_gap_s)
+    # (name, restart gap or None for a join, where the state file starts from)
+    scenarios = []
+    if cold:
+        scenarios += [("join", None, None)] + ([("restart", gap, None)] if gap is not None else [])
+    with tempfile.TemporaryDirectory(prefix="hil-join-state-") as tmp:
+        trip_file = Path(tmp) / "previous-trip.json"
+        if learnt_state:
+            result["previous_trip"] = previous_trip(config, trip_file, track=track, speed_kmh=speed_kmh,
+                                                    seed=seed, controller=controller)
+            scenarios += [("join_stored", None, "previous trip")]
+            if gap is not None:
+                scenarios += [("restart_stored", gap, "previous trip"), ("restart_own_writes", gap, "empty")]
+        for join in joins:
+            t0, t1 = join + delay_s, join + delay_s + window_s
+            entry = {"join_s": join, "uninterrupted": score(base, t0, t1)}
+            for name, gap_s, state_from in scenarios:
+                state_path = None
+                if state_from is not None:
+                    state_path = Path(tmp) / f"{name}-{join:g}.json"
+                    if state_from == "previous trip":
+                        state_path.write_bytes(trip_file.read_bytes())
+                lifetime = {"join_at_s": join} if gap_s is None else {"restarts": [(join - gap_s, join)]}
+                run = drive(config, learnt_state_path=state_path, **lifetime, **common)
+                figures = score(run, t0, t1)
+                active = first_active_s(run, join)
+                figures["active_after_s"] = None if active is None else round(active - join, 6)
+                if state_path is not None:
+                    figures["restored_offset_m_per_s2"] = run.restored_offset
+                figures["decision_correlation_minus_uninterrupted"] = (
+                    figures["decision_correlation"] - entry["uninterrupted"]["decision_correlation"])
+                if figures["heave_error_rms"] is not None and entry["uninterrupted"]["heave_error_rms"]:
+                    figures["heave_error_ratio_to_uninterrupted"] = (
+                        figures["heave_error_rms"] / entry["uninterrupted"]["heave_error_rms"])
+                entry[name] = figures
+            result["joins"].append(entry)
     return result
 
 
@@ -163,6 +213,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--window", type=float, default=DEFAULT_WINDOW_S, help="window length [s]")
     parser.add_argument("--restart-gap", type=float, default=None, metavar="G",
                         help="also kill the controller G s before each join time and restart it at it")
+    parser.add_argument("--learnt-state", action="store_true",
+                        help="also the drives with a state file: a join that starts from a previous trip's "
+                             "file and, with --restart-gap, restarts that read what the killed controller's "
+                             "last periodic write left")
+    parser.add_argument("--learnt-state-only", action="store_true",
+                        help="--learnt-state without the drives that have no state file")
     parser.add_argument("--config", default=None)
     parser.add_argument("--out", type=Path, default=None, help="directory for join.json")
     args = parser.parse_args(argv)
@@ -171,7 +227,9 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(args.config)
         result = join_experiment(config, track=args.track, speed_kmh=args.speed_kmh, seed=args.seed,
                                  joins_s=args.join or DEFAULT_JOINS_S, delay_s=args.delay, window_s=args.window,
-                                 restart_gap_s=args.restart_gap)
+                                 restart_gap_s=args.restart_gap,
+                                 learnt_state=args.learnt_state or args.learnt_state_only,
+                                 cold=not args.learnt_state_only)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -378,8 +378,9 @@ def test_unit_carries_the_service_contract(tmp_path):
                      f"ExecStart=/opt/susp/venv/bin/python -m firmware_py run --config {user} "
                      "--log /var/log/susp/can.log --listen-only "
                      f"--log-rotate-bytes {service.DEFAULT_SERVICE_ROTATE_BYTES} --lock-memory "
-                     f"--status-file {service.STATUS_FILE_PATH}",
-                     "LimitMEMLOCK=infinity", "RuntimeDirectory=susp-controller"):
+                     f"--status-file {service.STATUS_FILE_PATH} --state-file {service.LEARNT_STATE_PATH}",
+                     "LimitMEMLOCK=infinity", "RuntimeDirectory=susp-controller",
+                     "StateDirectory=susp-controller"):
         assert expected in lines, expected
     # The unit's command line is one the runner accepts, and it rotates and locks memory.
     exec_start = next(line for line in lines if line.startswith("ExecStart="))
@@ -387,6 +388,7 @@ def test_unit_carries_the_service_contract(tmp_path):
     parsed = runner.build_parser().parse_args(argv[argv.index("run") + 1:])
     assert parsed.log_rotate_bytes == service.DEFAULT_SERVICE_ROTATE_BYTES and parsed.lock_memory
     assert parsed.status_file == service.STATUS_FILE_PATH
+    assert parsed.state_file == service.LEARNT_STATE_PATH
     # A configuration that rotates on its own is left to do so.
     rotating = tmp_path / "rotating.toml"
     rotating.write_text(user.read_text() + "[logging]\nrotate_max_bytes = 1000000\n")

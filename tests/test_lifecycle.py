@@ -26,10 +26,11 @@ import pytest
 
 from rich.console import Console
 
-from firmware_py import bus_session, canlog, monitor, runner, scheduler, sdnotify
+from firmware_py import bus_session, canlog, learnt_state, monitor, runner, scheduler, sdnotify
 from firmware_py.bus import set_receive_buffer
 from firmware_py.codec import DAMPER_CMD, SUSP_STATUS, FrameDecoder, FrameEncoder
 from firmware_py.config import load_config
+from firmware_py.control.estimator import LearntState
 from firmware_py.types import ControllerState, ControlMode
 
 from bus_support import multicast_usable, private_multicast_group
@@ -382,9 +383,17 @@ def test_every_way_out_sends_the_fail_safe_command_once_and_flushes_the_log(
                 raise ValueError("injected")
             return plain(self, *args, **kwargs)
         monkeypatch.setattr(runner.ControllerCore, "on_frame", on_frame)
+    state_file = tmp_path / "learnt-state.json"
+    seeded_at = time.time() - 100.0
+    store = learnt_state.LearntStateFile.from_config(CONFIG, state_file)
+    store.clock = lambda: seeded_at
+    store.save(LearntState(0.05, 60.0))
     r, code, heard, records = _demo_run(tmp_path, duration=2.0 if how != "duration" else 0.6,
-                                        trigger=trigger)
+                                        trigger=trigger, extra=("--state-file", str(state_file)))
     assert code == expected_code
+    # the learnt state is written on this way out too, after the fail-safe frames
+    assert json.loads(state_file.read_text())["written_unix_s"] > seeded_at
+    assert learnt_state.LearntStateFile.from_config(CONFIG, state_file).load()[0] is not None
     assert r.fail_safe_sends == 1 and len(_fail_safe_records(records)) == 1
     assert _is_fail_safe(_decoded(heard))
     logged = _logged_sent(tmp_path / "run.log")           # flushed: the last frames are in it

@@ -61,6 +61,20 @@ against 0.064 m/s uninterrupted, and 0.42 (0.35-0.51) against 0.45.
   0.5...2 s (zero-mean velocity) both measured worse in that window (0.41-0.48 / 0.08-0.14 m/s):
   a high corner hands its distorted state to the slow one, and the velocity is not zero-mean over
   a second or two. The prior is the best of those measured.
+* Learnt offset (``LearntState``, kept by the runtime in its state file, ``firmware_py.learnt_state``).
+  What the prior lacks above costs little on a rough road but much on a smooth one, where the
+  body moves little and the offset transient b t e^(-w_h t) (0.059 m/s at its peak for the plant's
+  0.05 m/s2) outweighs the motion: iso-smooth 15 km/h, seeds 1-3, 9 joins, window [join + 2 s,
+  join + 6 s]: 0.333 against 0.412 uninterrupted, heave error 0.056 against 0.023 m/s. The offset
+  is therefore also averaged (the mean of a_v, up to ``OFFSET_AVERAGE_S``) and a restart starts
+  the high-pass from the stored mean: 0.426 and 0.015 m/s (rough: 0.427 / 0.078 m/s against
+  0.449 / 0.064). A gap in the samples (``reset``) keeps the learnt offset too. A bounded-prior
+  estimate without a stored value (the high-pass's offset pinned to the running mean of a_v with
+  the weight of a 2 s prior of 0 for the first 10 s) measured 0.36 / 0.42 / 0.30 on seed 1
+  (cold prior: 0.31 / 0.40 / 0.30, stored: 0.44 / 0.49 / 0.38, uninterrupted 0.42 / 0.47 / 0.38)
+  and, on iso-rough seed 1, 0.36 / 0.32 / 0.41 (cold prior 0.42 / 0.37 / 0.38): within 2 s the
+  mean of an acceleration knows the offset only to the velocity change over 2 s divided by 2 s,
+  no better than the zero prior on a 0.05 m/s2 offset, and much worse on a rough road.
 * ``ready``: the derivatives have their second sample and the heave chain ``HEAVE_WARM_UP_S``
   (0.4 s) of samples: measured as above, the ungated decisions correlate 0.29 with the ideal in
   the first 0.2 s after a join and 0.43 in 0.2-0.4 s (uninterrupted: 0.43, 0.51), from 0.4 s on
@@ -70,6 +84,7 @@ against 0.064 m/s uninterrupted, and 0.42 (0.35-0.51) against 0.45.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 from firmware_py.control.allocation import invert_in_place
 from firmware_py.control.filters import FirstOrderFilter
@@ -77,6 +92,11 @@ from firmware_py.control.filters import FirstOrderFilter
 # Samples (as time) from the first one until the estimates count as trustworthy (module docstring,
 # "Start-up": measured on joins while driving).
 HEAVE_WARM_UP_S = 0.4
+# The offset kept across restarts (``LearntState``) is the mean of a_v: worth storing after 10 s
+# (error: the velocity change over 10 s / 10 s, about 0.01 m/s2 on a smooth road), averaged over
+# at most 60 s (exponentially beyond: an offset drifts with temperature over minutes).
+OFFSET_LEARNT_S = 10.0
+OFFSET_AVERAGE_S = 60.0
 
 NO_CORNER_LOST = -1
 SEVERAL_CORNERS_LOST = 4
@@ -109,33 +129,87 @@ def attitude_plane_operator(arm_x, arm_y, lost: int) -> tuple[tuple[float, ...],
     return tuple(op[1]), tuple(op[2])
 
 
+@dataclass(frozen=True)
+class LearntState:
+    """What the estimates learn slowly and a restart would otherwise have to learn again (the
+    runtime keeps it in a state file, ``firmware_py.learnt_state``).
+
+    ``heave_accel_offset_m_per_s2``: the DC part of the vertical acceleration a_v (accelerometer
+    offset projected on the vertical, plus any gravity and projection mismatch), the mean of a_v
+    over the last ``averaged_s`` of samples (at most ``OFFSET_AVERAGE_S``). Only the vertical is
+    kept: AccelX/AccelY offsets enter a_v through the attitude (second order)."""
+    heave_accel_offset_m_per_s2: float
+    averaged_s: float
+
+
 class HeaveVelocityFilter:
     """ż = s / (s + w_h)² · a_v: a high-pass then a leaky integrator, both at the nominal corner,
-    started from the prior "no sensor offset, no velocity" (see the module docstring, "Start-up").
-    ``ready`` after ``warm_up_s`` of samples."""
+    started from the prior "no velocity" and an offset prior (0, a stored ``LearntState``, or
+    after a gap in the samples the offset learnt so far; module docstring, "Start-up").
+    ``ready`` after ``warm_up_s`` of samples.
 
-    __slots__ = ("_hp", "_int", "_n_warm_up", "samples")
+    Beside the chain, the offset is averaged for keeping (``learnt_state``): the mean of a_v over
+    the samples seen, a running mean up to ``OFFSET_AVERAGE_S`` and an exponential one beyond (the
+    offset drifts with temperature). The mean of an acceleration over t is the offset plus the
+    velocity change over t divided by t, so it is far closer to the offset than what the 0.05 Hz
+    high-pass removes (its low-pass part carries w_h times the body's velocity: 0.016 m/s2 on a
+    smooth road). A stored value starts the mean with the weight of the time it averaged (a
+    bounded prior: its variance shrinks as 1 / samples)."""
+
+    __slots__ = ("_hp", "_int", "_n_warm_up", "_n_learnt", "_n_average", "samples", "offset_mean",
+                 "offset_weight")
 
     def __init__(self, corner_hz: float, period_s: float, warm_up_s: float):
         self._hp = FirstOrderFilter.high_pass(corner_hz, period_s)
         self._int = FirstOrderFilter.leaky_integrator(corner_hz, period_s)
         self._n_warm_up = int(round(warm_up_s / period_s))
-        self.reset()
+        self._n_learnt = OFFSET_LEARNT_S / period_s
+        self._n_average = OFFSET_AVERAGE_S / period_s
+        self.offset_mean = 0.0
+        self.offset_weight = 0.0     # samples behind offset_mean (<= OFFSET_AVERAGE_S / period)
+        self.samples = 0
+        self._start(0.0)
 
     @property
     def ready(self) -> bool:
         return self.samples >= self._n_warm_up
 
+    @property
+    def offset_learnt(self) -> bool:
+        return self.offset_weight >= self._n_learnt
+
+    def learnt_state(self) -> LearntState | None:
+        if not self.offset_learnt:
+            return None
+        return LearntState(self.offset_mean, self.offset_weight * self._hp.period_s)
+
+    def start_from(self, learnt: LearntState) -> None:
+        """Start afresh, the offset from a stored value (a restart)."""
+        self.offset_mean = float(learnt.heave_accel_offset_m_per_s2)
+        self.offset_weight = min(max(float(learnt.averaged_s), 0.0) / self._hp.period_s, self._n_average)
+        self._start(self.offset_mean)
+
     def reset(self) -> None:
-        # Input and output zero "before" the first sample: the first acceleration is motion, not
-        # the accelerometer's offset, and the body starts at the mean velocity of a drive, 0.
-        self._hp.set_state(0.0, 0.0)
+        # A gap in the samples: the motion is forgotten, the offset (a property of the sensor)
+        # is not, once learnt.
+        self._start(self.offset_mean if self.offset_learnt else 0.0)
+
+    def _start(self, offset_prior: float) -> None:
+        # Input and output zero "before" the first sample, less the offset prior: the first
+        # acceleration is motion (beyond the known offset), and the body starts at the mean
+        # velocity of a drive, 0.
+        self._hp.set_state(offset_prior, 0.0)
         self._int.set_state(0.0, 0.0)
         self.samples = 0
 
     def update(self, a_v: float) -> float:
         if self.samples < self._n_warm_up:
             self.samples += 1
+        weight = self.offset_weight + 1.0
+        if weight > self._n_average:
+            weight = self._n_average
+        self.offset_weight = weight
+        self.offset_mean += (a_v - self.offset_mean) / weight
         return self._int.update(self._hp.update(a_v))
 
 
@@ -174,6 +248,16 @@ class BodyStateEstimator:
         """The estimates no longer rest on start-up assumptions: the heave chain has run its
         warm-up and the rate derivatives (lever arm) have their second sample."""
         return self._heave.ready and self._dp.ready
+
+    def learnt_state(self) -> LearntState | None:
+        """The slowly learnt state worth keeping across a restart; None while it still rests on
+        the start-up prior."""
+        return self._heave.learnt_state()
+
+    def start_from(self, learnt: LearntState) -> None:
+        """Start afresh from a stored ``LearntState`` (the warm-up still runs)."""
+        self.reset()
+        self._heave.start_from(learnt)
 
     def update(self, accel, rates, wheel_travel, lost: int) -> None:
         """One sample: specific force at the IMU (3), body rates (3), wheel travels (4, bump +),

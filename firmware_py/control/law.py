@@ -42,7 +42,7 @@ from firmware_py.control import skyhook
 from firmware_py.control.comfort import ComfortLaw
 from firmware_py.control.allocation import ForceAllocator
 from firmware_py.control.filters import FirstOrderFilter
-from firmware_py.control.estimator import (NO_CORNER_LOST, SEVERAL_CORNERS_LOST, BodyStateEstimator,
+from firmware_py.control.estimator import (NO_CORNER_LOST, SEVERAL_CORNERS_LOST, BodyStateEstimator, LearntState,
                                            StrutVelocityEstimator, lost_corner_index)
 from firmware_py.control.semiactive import SemiActiveRealiser, slew_limit
 from firmware_py.damper import DamperCharacteristic
@@ -166,6 +166,15 @@ class ControlLaw:
         """The estimates are trustworthy: no filter output rests on a start-up assumption any
         more (the runtime stays in INIT until then)."""
         return self.body.ready and self.struts.ready
+
+    def learnt_state(self) -> LearntState | None:
+        """What a restart should start from (``estimator.LearntState``); None until learnt."""
+        return self.body.learnt_state()
+
+    def start_from(self, learnt: LearntState) -> None:
+        """Start the estimates from a stored ``LearntState`` (a restart; INIT still lasts the
+        warm-up)."""
+        self.body.start_from(learnt)
 
     # ------------------------------------------------------------------------------------------
     def reset(self) -> None:
