@@ -9,6 +9,8 @@
               (hil.bound.run_bound)
     vcan-vm   the qemu VM with a real Linux vcan stack (hil.vcan_vm)
     bench     timing benchmark of the controller cycle (hil.bench)
+    sweep     a parameter grid x tracks x speeds x seeds -> sweep.csv, sweep.md, plots
+              (hil.sweep.run_sweep)
     join      controllers joining a driving vehicle against one that ran all along, scored
               against the plant's truth (hil.join)
 """
@@ -28,6 +30,7 @@ BUSES = ("virtual", "udp_multicast", "socketcan")
 DELEGATED = {
     "vcan-vm": ("hil.vcan_vm", "start/stop/run inside the vcan qemu VM"),
     "bench": ("hil.bench", "benchmark the controller cycle"),
+    "sweep": ("hil.sweep", "a parameter grid x tracks x speeds x seeds on a process pool or Dask"),
     "join": ("hil.join", "join while driving: joined/restarted controllers vs the uninterrupted one"),
 }
 
@@ -96,6 +99,9 @@ def _compare_parser(sub) -> None:
     p.add_argument("--no-robustness", action="store_true",
                    help="skip the robustness column (every controller again on the mismatch vehicle)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: CPU count)")
+    p.add_argument("--scheduler", default=None,
+                   help="'local' (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler; the "
+                        "workers write --out, so give an absolute path they share); default: a process pool")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--config", default=None)
 
@@ -239,8 +245,15 @@ def _dispatch(argv: list[str]) -> int:
             except argparse.ArgumentTypeError as exc:
                 print(f"error: --fixed-currents: {exc}", file=sys.stderr)
                 return 2
-        result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs, seed=args.seed,
-                                fixed_currents=fixed, robustness=not args.no_robustness)
+        from firmware_py.executor import SchedulerAddressError, check_scheduler  # noqa: PLC0415
+        try:
+            check_scheduler(args.scheduler)
+        except SchedulerAddressError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs,
+                                seed=args.seed, fixed_currents=fixed,
+                                robustness=not args.no_robustness, scheduler=args.scheduler)
         print((args.out / "compare.md").read_text("utf-8"))
         return 0 if result["complete"] else 1
     if args.verb == "demo":

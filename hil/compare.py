@@ -1,7 +1,8 @@
 """The reference's 12 cases for every controller, side by side with [T] tables 5-11, and the demo.
 
-Every run is an independent ``hil.harness.run_closed_loop`` on the virtual lockstep bus, in a
-process pool (one run per worker at a time; the plant and controller of one run share a process).
+Every run is an independent ``hil.harness.run_closed_loop`` on the virtual lockstep bus, on the
+executor layer (``firmware_py.executor`` through ``hil.sweep.run_grid``: a process pool, or a Dask
+cluster; one run per worker at a time; the plant and controller of one run share a process).
 Results are collected by (case, controller), so the output does not depend on completion order.
 
 The "best fixed setting" is the plant's own semi-active damper held at a constant current
@@ -17,13 +18,10 @@ rate -10 %), into ``runs-mismatch/``.
 from __future__ import annotations
 
 import json
-import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from hil import report
 from hil.reference import TABLE_METRICS, load_reference, reference_value
@@ -104,23 +102,19 @@ def load_matrix(out_dir: Path, cases, controllers, vehicle: str = NOMINAL_VEHICL
 
 
 def run_matrix(config, cases, controllers, out_dir: Path, *, duration_s: float | None, seed: int,
-               jobs: int | None, desc: str, vehicle: str = NOMINAL_VEHICLE) -> dict[str, dict[str, dict]]:
+               jobs: int | None, desc: str, vehicle: str = NOMINAL_VEHICLE,
+               scheduler: str | None = None) -> dict[str, dict[str, dict]]:
     """Run every (case, controller) on ``vehicle`` into ``out_dir/runs[-vehicle]/<case>/<controller>``;
-    returns results[case][controller] = metrics."""
+    returns results[case][controller] = metrics. A fixed grid on the sweep's executor layer
+    (``hil.sweep.run_grid``): a process pool of ``jobs`` workers, or a Dask ``scheduler``."""
+    from hil.sweep import run_grid  # noqa: PLC0415
+
     jobs_list = [(config, c, k, duration_s, seed, str(run_dir(out_dir, c, k, vehicle)), vehicle)
                  for c in cases for k in controllers]
     results: dict[str, dict[str, dict]] = {c: {} for c in cases}
-    workers = max(1, min(jobs or os.cpu_count() or 1, len(jobs_list)))
-    if workers == 1:
-        for job in tqdm(jobs_list, desc=desc, unit="run"):
-            case_key, controller, metrics = _run_one(job)
-            results[case_key][controller] = metrics
-        return results
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(_run_one, job) for job in jobs_list]
-        for fut in tqdm(as_completed(futures), total=len(futures), desc=desc, unit="run"):
-            case_key, controller, metrics = fut.result()
-            results[case_key][controller] = metrics
+    for case_key, controller, metrics in run_grid(_run_one, jobs_list, workers=jobs,
+                                                  scheduler=scheduler, desc=desc):
+        results[case_key][controller] = metrics
     return results
 
 
@@ -454,7 +448,8 @@ def provenance(config) -> dict:
 
 
 def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1,
-                   fixed_currents=FIXED_SWEEP_A, robustness: bool = True, cases=None) -> dict:
+                   fixed_currents=FIXED_SWEEP_A, robustness: bool = True, cases=None,
+                   scheduler: str | None = None) -> dict:
     """Every case for every controller and every fixed setting of ``fixed_currents`` (empty: no
     sweep, no best-fixed column), on the nominal vehicle and (``robustness``) on the mismatched
     one."""
@@ -462,11 +457,12 @@ def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | No
     keys = [c.key for c in CASES] if cases is None else list(cases)
     fixed = fixed_controllers(fixed_currents)
     results = run_matrix(config, keys, CONTROLLERS + fixed, out_dir, duration_s=duration,
-                         seed=seed, jobs=jobs, desc="compare")
+                         seed=seed, jobs=jobs, desc="compare", scheduler=scheduler)
     mismatched = None
     if robustness:
         mismatched = run_matrix(config, keys, CONTROLLERS + fixed, out_dir, duration_s=duration, seed=seed,
-                                jobs=jobs, desc=f"compare ({ROBUSTNESS_VEHICLE})", vehicle=ROBUSTNESS_VEHICLE)
+                                jobs=jobs, desc=f"compare ({ROBUSTNESS_VEHICLE})", vehicle=ROBUSTNESS_VEHICLE,
+                                scheduler=scheduler)
     columns = CONTROLLERS
     if fixed:
         add_best_fixed(results, fixed)
