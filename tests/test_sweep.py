@@ -57,13 +57,13 @@ def test_the_table_is_the_same_bytes_on_every_executor(tmp_path):
     pytest.importorskip("distributed")
     grid = sweep.parse_grid(GRID)
     tables, rows_of = {}, {}
-    for label, kwargs in {"here": dict(workers=1), "pool": dict(workers=2),
-                          "dask": dict(workers=2, scheduler="local")}.items():
+    # (a process pool against this process: tests/test_fleet.py, tests/test_executor.py)
+    for label, kwargs in {"here": dict(workers=1), "dask": dict(workers=2, scheduler="local")}.items():
         out = tmp_path / label
         rows_of[label] = sweep.run_sweep(grid, out, **kwargs)
         tables[label] = (out / "sweep.csv").read_bytes()
         assert len(rows_of[label]) == 4
-    assert tables["here"] == tables["pool"] == tables["dask"]
+    assert tables["here"] == tables["dask"]
     by = {(r["controller"], r["controller.zeta_heave"]): r for r in rows_of["here"]}
     # the gain acts on the controller and not on a fixed damper setting
     assert by[("fixed:1.0", 0.4)]["heave_rms"] == by[("fixed:1.0", 1.6)]["heave_rms"]
