@@ -1,10 +1,19 @@
 """Opening the CAN bus, sizing its socket receive buffer, reading the kernel's drop counters.
 
-Where the bus comes from (per key, first that names it wins):
-1. the command line (``--interface``, ``--channel``),
-2. python-can's own configuration (``can.rc`` / ``~/.canrc``, ``CAN_INTERFACE``, ``CAN_CHANNEL``,
-   ``CAN_CONFIG``), only when ``bus.use_python_can_config`` is true and ``--interface`` is not given,
-3. our TOML (``bus.interface``, ``bus.channel``, ``bus.bitrate``).
+The bus arguments are python-can's own (``can.cli.add_bus_arguments``): ``-i/--interface`` (any
+``can.VALID_INTERFACES``: socketcan, pcan, kvaser, vector, slcan, gs_usb, virtual,
+udp_multicast, ...), ``-c/--channel``, ``-b/--bitrate``, ``--fd``, ``--data-bitrate``,
+``--timing`` and ``--bus-kwargs NAME=VALUE ...``; the bus is opened by
+``can.cli.create_bus_from_namespace``. Where each value comes from:
+
+1. the command line, key by key,
+2. the TOML ``[bus]`` table (``interface``, ``channel``, ``bitrate``, ``fd``, ``data_bitrate`` and
+   the ``[bus.kwargs]`` table passed to the bus class),
+3. when neither names an interface (``interface = ""``, the shipped default): python-can's own
+   configuration, ``can.util.load_config(context="susp-controller")`` (``can.rc``, the
+   ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment, the ``[susp-controller]`` or
+   ``[default]`` section of ``~/.canrc`` / ``/etc/can.conf``); its values then stand over the
+   TOML's, the command line's over both.
 
 Drops: python-can's socketcan reader expects exactly one control message (the timestamp) per
 frame, so SO_RXQ_OVFL (the per-socket drop counter as ancillary data) cannot be enabled without
@@ -16,12 +25,15 @@ buffer) show up end to end as E2E counter gaps (``lost``) per frame ID.
 """
 from __future__ import annotations
 
+import argparse
 import logging
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
+import can.cli
+import can.util
 
 from firmware_py.schema import ConfigError
 
@@ -31,6 +43,13 @@ log = logging.getLogger("firmware_py.bus")
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 SOCKET_INTERFACES = ("socketcan", "udp_multicast")
 SYSFS_DROP_COUNTERS = ("rx_dropped", "rx_over_errors", "rx_fifo_errors")
+# the section of a can.rc / ~/.canrc that python-can's load_config reads for this program
+PYTHON_CAN_CONTEXT = "susp-controller"
+# the namespace attributes can.cli.add_bus_arguments defines (without --filter)
+BUS_ARGUMENTS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "bus_kwargs")
+NO_INTERFACE_FIX = ('give -i/--interface (e.g. -i socketcan -c can0, -i pcan -c PCAN_USBBUS1), '
+                    'set [bus] interface in the configuration, or configure python-can '
+                    '(CAN_INTERFACE, or a [susp-controller] section in ~/.canrc)')
 
 
 class BusOpenError(RuntimeError):
@@ -45,13 +64,63 @@ class BusSpec:
     kwargs: dict = field(default_factory=dict)
 
     def describe(self) -> str:
-        return f"{self.interface}:{self.channel} (from {self.source})"
+        return f"{self.interface}:{self.channel or '(default channel)'} (from {self.source})"
 
 
-def resolve_bus_spec(config, interface: str | None = None, channel: str | None = None) -> BusSpec:
-    """Where the bus comes from (see the module doc); an interface python-can does not know is
-    a ConfigError (a usage error, exit 2), not a bus that fails to open."""
-    spec = _resolve_bus_spec(config, interface, channel)
+# ------------------------------------------------------------------------------------------------
+# the command line
+# ------------------------------------------------------------------------------------------------
+def add_bus_arguments(parser: argparse.ArgumentParser, *, defaults_from: str = "[bus] of the configuration") -> None:
+    """python-can's bus arguments on ``parser``; every one of them reads as None when not given
+    (python-can leaves them out of the namespace)."""
+    can.cli.add_bus_arguments(parser, group_title=f"CAN bus (python-can's arguments; default: {defaults_from})")
+    parser.set_defaults(**{name: None for name in BUS_ARGUMENTS})
+
+
+def bus_options(args) -> dict:
+    """The bus arguments the command line gave (namespace attributes that are not None)."""
+    return {name: getattr(args, name) for name in BUS_ARGUMENTS if getattr(args, name, None) is not None}
+
+
+def bus_argv(options: dict) -> list[str]:
+    """The command-line words that give a child process the same bus (``bus_options`` keys)."""
+    argv: list[str] = []
+    if options.get("interface"):
+        argv += ["--interface", str(options["interface"])]
+    if options.get("channel") not in (None, ""):
+        argv += ["--channel", str(options["channel"])]
+    if options.get("bitrate"):
+        argv += ["--bitrate", str(int(options["bitrate"]))]
+    if options.get("fd"):
+        argv.append("--fd")
+    if options.get("data_bitrate"):
+        argv += ["--data-bitrate", str(int(options["data_bitrate"]))]
+    if options.get("timing") is not None:
+        argv += ["--timing", *_timing_words(options["timing"])]
+    if options.get("bus_kwargs"):
+        argv += ["--bus-kwargs", *(f"{k}={v}" for k, v in options["bus_kwargs"].items())]
+    return argv
+
+
+def _timing_words(timing) -> list[str]:
+    if isinstance(timing, can.BitTimingFd):
+        names = ("f_clock", "nom_brp", "nom_tseg1", "nom_tseg2", "nom_sjw",
+                 "data_brp", "data_tseg1", "data_tseg2", "data_sjw")
+    else:
+        names = ("f_clock", "brp", "tseg1", "tseg2", "sjw", "nof_samples")
+    return [f"{name}={getattr(timing, name)}" for name in names]
+
+
+# ------------------------------------------------------------------------------------------------
+# where the bus comes from
+# ------------------------------------------------------------------------------------------------
+def resolve_bus_spec(config, interface: str | None = None, channel: str | None = None,
+                     **options) -> BusSpec:
+    """Where the bus comes from (see the module doc). ``options``: the command line's other bus
+    arguments (``bitrate``, ``fd``, ``data_bitrate``, ``timing``, ``bus_kwargs``). An interface
+    python-can does not know, or none at all, is a ConfigError (a usage error, exit 2), not a bus
+    that fails to open."""
+    spec = _resolve_bus_spec(config, interface, channel, options)
     if spec.interface not in can.VALID_INTERFACES:
         raise ConfigError("bus.interface", spec.interface,
                           f"unknown CAN interface (from {spec.source}): give one of "
@@ -59,24 +128,65 @@ def resolve_bus_spec(config, interface: str | None = None, channel: str | None =
     return spec
 
 
-def _resolve_bus_spec(config, interface: str | None, channel: str | None) -> BusSpec:
+def bus_spec_from_args(config, args) -> BusSpec:
+    """``resolve_bus_spec`` for a namespace parsed with ``add_bus_arguments``."""
+    options = bus_options(args)
+    return resolve_bus_spec(config, options.pop("interface", None), options.pop("channel", None), **options)
+
+
+def toml_bus_options(bus_cfg) -> dict:
+    """The TOML ``[bus]`` as bus arguments (unset values left out)."""
+    out: dict = {"bitrate": bus_cfg.bitrate}
+    if bus_cfg.fd:
+        out["fd"] = True
+    if bus_cfg.data_bitrate:
+        out["data_bitrate"] = bus_cfg.data_bitrate
+    out.update(bus_cfg.kwargs)
+    return out
+
+
+def forwarded_bus_options(config, options: dict) -> dict:
+    """The bus arguments (``bus_options`` shape) that give another process the bus this one
+    resolves from the TOML ``[bus]`` and the command line's ``options``: ``bus_argv`` of them
+    opens the same bus in the plant and the controller processes of a HIL run."""
     bus_cfg = config.bus
+    out: dict = {"bitrate": bus_cfg.bitrate}
+    if bus_cfg.fd:
+        out["fd"] = True
+    if bus_cfg.data_bitrate:
+        out["data_bitrate"] = bus_cfg.data_bitrate
+    out.update({k: v for k, v in options.items() if k != "bus_kwargs" and v is not None})
+    out["bus_kwargs"] = {**bus_cfg.kwargs, **(options.get("bus_kwargs") or {})}
+    return out
+
+
+def _command_line_options(options: dict) -> dict:
+    out = {k: v for k, v in options.items() if k != "bus_kwargs" and v is not None}
+    out.update(options.get("bus_kwargs") or {})
+    return out
+
+
+def _resolve_bus_spec(config, interface: str | None, channel: str | None, options: dict) -> BusSpec:
+    bus_cfg = config.bus
+    kwargs = toml_bus_options(bus_cfg)
+    cli = _command_line_options(options)
     if interface is not None:
-        return BusSpec(interface, channel or bus_cfg.channel, "command line",
-                       {"bitrate": bus_cfg.bitrate})
-    if bus_cfg.use_python_can_config:
-        try:
-            pc = can.util.load_config()
-        except (can.CanError, ValueError, OSError) as exc:
-            raise ConfigError("bus.use_python_can_config", True,
-                              f"python-can configuration (can.rc, CAN_* environment) is unusable: "
-                              f"{exc}: fix it, or give --interface") from None
-        extra = {k: v for k, v in pc.items() if k not in ("interface", "channel")}
-        extra.setdefault("bitrate", bus_cfg.bitrate)
-        chan = channel or pc.get("channel") or bus_cfg.channel
-        return BusSpec(str(pc["interface"]), str(chan), "python-can configuration", extra)
-    return BusSpec(bus_cfg.interface, channel or bus_cfg.channel, "configuration file",
-                   {"bitrate": bus_cfg.bitrate})
+        return BusSpec(interface, channel or bus_cfg.channel, "command line", {**kwargs, **cli})
+    if bus_cfg.interface:
+        return BusSpec(bus_cfg.interface, channel or bus_cfg.channel, "configuration file", {**kwargs, **cli})
+    try:
+        pc = can.util.load_config(context=PYTHON_CAN_CONTEXT)
+    except can.CanInterfaceNotImplementedError as exc:
+        if "None" in str(exc):
+            raise ConfigError("bus.interface", "", f"no CAN interface given: {NO_INTERFACE_FIX}") from None
+        raise ConfigError("bus.interface", "", f"python-can configuration (can.rc, CAN_* environment) is "
+                          f"unusable: {exc}: fix it, or {NO_INTERFACE_FIX}") from None
+    except (can.CanError, ValueError, TypeError, OSError) as exc:
+        raise ConfigError("bus.interface", "", f"python-can configuration (can.rc, CAN_* environment) is "
+                          f"unusable: {exc}: fix it, or give --interface") from None
+    extra = {k: v for k, v in pc.items() if k not in ("interface", "channel") and v is not None}
+    chan = channel or pc.get("channel") or bus_cfg.channel
+    return BusSpec(str(pc["interface"]), str(chan), "python-can configuration", {**kwargs, **extra, **cli})
 
 
 STANDARD_ID_MASK = 0x7FF
@@ -104,17 +214,27 @@ def with_receive_filters(spec: BusSpec, filters: list[dict] | None) -> BusSpec:
 
 
 def open_bus(spec: BusSpec, **kwargs) -> can.BusABC:
-    """Opens the bus or raises BusOpenError with one readable line."""
+    """Opens the bus through python-can's ``create_bus_from_namespace`` (as its own tools do) or
+    raises BusOpenError with one readable line."""
     options = dict(spec.kwargs)
     options.update(kwargs)
+    namespace = argparse.Namespace(interface=spec.interface, bus_kwargs=options)
+    if spec.channel:
+        namespace.channel = spec.channel
     try:
-        return can.Bus(interface=spec.interface, channel=spec.channel, **options)
-    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
-        hint = ""
+        return can.cli.create_bus_from_namespace(namespace)
+    except argparse.ArgumentError as wrapped:   # python-can's wrapper around what the bus raised
+        exc = wrapped.__cause__ or wrapped
+        hint = "check -i/--interface, -c/--channel and --bus-kwargs (is the adapter connected, its driver installed?)"
         if spec.interface == "udp_multicast" and "msgpack" in str(exc):
             from firmware_py.extras import needs_extra  # noqa: PLC0415
-            hint = f"; {needs_extra('udp_multicast', 'udp')}"
-        raise BusOpenError(f"cannot open CAN bus {spec.describe()}: {exc}{hint}") from None
+            hint = needs_extra("udp_multicast", "udp")
+        raise BusOpenError(f"cannot open CAN bus {spec.describe()}: {_one_line(exc)}: {hint}") from exc
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def bus_socket(bus: can.BusABC) -> socket.socket | None:

@@ -232,6 +232,39 @@ class LockedLogger(can.Listener):
             self.writer.stop()
 
 
+# Formats whose python-can reader or writer needs a package python-can does not depend on.
+OPTIONAL_FORMAT_PACKAGES = {".mf4": ("asammdf", "python-can[mf4]")}
+
+
+def format_suffix(path: Path) -> str:
+    """The suffix that names the log format: ``x.log.gz`` -> ``.log``."""
+    suffixes = [s.lower() for s in Path(path).suffixes]
+    if suffixes and suffixes[-1] == ".gz" and len(suffixes) >= 2:
+        return suffixes[-2]
+    return suffixes[-1] if suffixes else ""
+
+
+def log_format_problem(path: str | os.PathLike, role: str, supported=None) -> str | None:
+    """Why python-can cannot handle a log at ``path`` (a suffix it has no reader or writer for,
+    or a format whose optional package is missing), as one line naming the fix; None when it
+    can. ``supported``: the suffixes python-can handles for this role (default: its writers)."""
+    import importlib.util  # noqa: PLC0415
+
+    if supported is None:
+        from can.io.logger import MESSAGE_WRITERS as supported  # noqa: PLC0415, N811
+    path = Path(path)
+    kind = format_suffix(path)
+    known = sorted(set(supported) | {".log"})
+    if kind not in known:
+        return (f"{path}: unknown {role} log format {kind or '(no suffix)'!r}: give the file one of "
+                f"the suffixes {', '.join(known)} (text formats may end in .gz)")
+    needed = OPTIONAL_FORMAT_PACKAGES.get(kind)
+    if needed and importlib.util.find_spec(needed[0]) is None:
+        return (f"{path}: {kind} needs the package {needed[0]}, which is not "
+                f"installed: pip install '{needed[1]}' (or {needed[0]})")
+    return None
+
+
 def open_can_log(path: str | os.PathLike, logging_config: Any, **writer_kwargs: Any) -> can.Listener:
     """A Listener that writes every frame it receives to ``path`` (format from the suffix).
 

@@ -164,13 +164,25 @@ class RuntimeConfig:
                               f"must be below half the period ({self.period_s * 500:g} ms)")
 
 
+def can_interfaces() -> tuple[str, ...]:
+    """"" (python-can's own configuration decides) and every interface python-can knows,
+    plugins included; python-can is imported only when a configuration is checked."""
+    import can  # noqa: PLC0415
+    return ("", *sorted(can.VALID_INTERFACES))
+
+
 @dataclass(frozen=True)
 class BusConfig:
-    interface: str = spec(choices=("socketcan", "virtual", "udp_multicast"))
-    channel: str = spec()
-    bitrate: int = spec(10_000, 1_000_000)
+    interface: str = spec(choices=can_interfaces, doc='any python-can interface (socketcan, pcan, kvaser, '
+                          'vector, slcan, gs_usb, virtual, udp_multicast, ...); "" = python-can\'s own '
+                          'configuration (can.rc, CAN_INTERFACE, [susp-controller] of ~/.canrc)')
+    channel: str = spec(doc='e.g. "can0", "PCAN_USBBUS1", "0"; "" = the interface\'s default')
+    bitrate: int = spec(10_000, 1_000_000, doc="nominal bit rate, bit/s (socketcan: set with ip link)")
+    fd: bool = spec(doc="CAN FD")
+    data_bitrate: int = spec(0, 12_000_000, doc="CAN FD data phase bit rate, bit/s; 0 = not set")
+    kwargs: dict[str, Any] = spec(doc="[bus.kwargs]: further keyword arguments of the python-can bus "
+                                  "class (strings, numbers, booleans), as --bus-kwargs gives them")
     receive_buffer_bytes: int = spec(0, 1 << 30, doc="SO_RCVBUF(FORCE) for the bus socket; 0 = leave")
-    use_python_can_config: bool = spec(doc="without --interface: take the bus from python-can's can.rc / CAN_* environment")
 
 
 @dataclass(frozen=True)
@@ -252,6 +264,8 @@ def _to_plain(obj: Any) -> Any:
         return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, tuple):
         return [_to_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return dict(obj)
     return obj
 
 
@@ -273,6 +287,8 @@ def _check_number(key: str, value: Any, meta: Mapping, integer: bool) -> float |
 
 def _convert(key: str, value: Any, tp: Any, meta: Mapping) -> Any:
     origin = typing.get_origin(tp)
+    if origin is dict:
+        return _free_table(key, value)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(key, value, "must be a table")
@@ -297,11 +313,32 @@ def _convert(key: str, value: Any, tp: Any, meta: Mapping) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(key, value, "must be a string")
-        choices = meta.get("choices")
+        choices = _choices(meta)
         if choices and value not in choices:
-            raise ConfigError(key, value, f"must be one of {', '.join(choices)}")
+            raise ConfigError(key, value, f"must be one of {', '.join(repr(c) if c == '' else c for c in choices)}")
         return value
     raise TypeError(f"unsupported schema type for {key}: {tp}")  # a programming error, not input
+
+
+FREE_TABLE_VALUE_TYPES = (str, int, float, bool)
+
+
+def _free_table(key: str, value: Any) -> dict:
+    """A table of keyword arguments for another library (e.g. [bus.kwargs]): any names, scalar
+    values."""
+    if not isinstance(value, Mapping):
+        raise ConfigError(key, value, "must be a table")
+    for name, item in value.items():
+        if not isinstance(item, FREE_TABLE_VALUE_TYPES):
+            raise ConfigError(f"{key}.{name}", item, "must be a string, a number or true/false")
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ConfigError(f"{key}.{name}", item, "must be finite")
+    return dict(value)
+
+
+def _choices(meta: Mapping) -> tuple | None:
+    choices = meta.get("choices")
+    return choices() if callable(choices) else choices
 
 
 @functools.lru_cache(maxsize=None)
@@ -330,12 +367,14 @@ def build_section(cls: type, values: Mapping, prefix: str) -> Any:
     return obj
 
 
-def _merge(base: dict, over: Mapping, prefix: str = "") -> dict:
+def _merge(base: dict, over: Mapping, prefix: str = "", free: frozenset[str] = frozenset()) -> dict:
     out = dict(base)
     for k, v in over.items():
         key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and isinstance(base.get(k), Mapping):
-            out[k] = _merge(base[k], v, key + ".")
+        if key in free and isinstance(v, Mapping) and isinstance(base.get(k), Mapping):
+            out[k] = {**base[k], **v}          # any names: checked when the section is built
+        elif isinstance(v, Mapping) and isinstance(base.get(k), Mapping):
+            out[k] = _merge(base[k], v, key + ".", free)
         elif k not in base:
             raise ConfigError(key, v, "unknown key")
         else:
@@ -371,6 +410,24 @@ def _section_types() -> dict[str, type]:
     return sections
 
 
+def _free_table_keys() -> frozenset[str]:
+    """Dotted keys of the tables whose names are not ours (fields typed ``dict``)."""
+    out: set[str] = set()
+
+    def walk(cls: type, prefix: str) -> None:
+        hints = _type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = hints[f.name]
+            if typing.get_origin(tp) is dict:
+                out.add(f"{prefix}{f.name}")
+            elif dataclasses.is_dataclass(tp):
+                walk(tp, f"{prefix}{f.name}.")
+
+    for name, cls in _section_types().items():
+        walk(cls, f"{name}.")
+    return frozenset(out)
+
+
 def load_config(path: str | Path | None = None, overrides: Mapping | None = None) -> Config:
     """Load defaults, merge the user's file and ``overrides`` over them, validate everything."""
     # A copy: the cached parse is shared by every load.
@@ -384,10 +441,10 @@ def load_config(path: str | Path | None = None, overrides: Mapping | None = None
             raise ConfigError(str(p), "<file>", f"cannot be read: {exc.strerror}") from None
         except UnicodeDecodeError:
             raise ConfigError(str(p), "<file>", "must be UTF-8 text") from None
-        raw = _merge(raw, _parse_toml(user_text, str(p)))
+        raw = _merge(raw, _parse_toml(user_text, str(p)), free=_free_table_keys())
         source = str(p)
     if overrides:
-        raw = _merge(raw, overrides)
+        raw = _merge(raw, overrides, free=_free_table_keys())
     sections = _section_types()
     built: dict[str, Any] = {}
     for name, cls in sections.items():
@@ -453,7 +510,10 @@ def _json_type(tp: Any, meta: Mapping, default: Any) -> dict:
     if dataclasses.is_dataclass(tp):
         return _section_schema(tp, default if isinstance(default, Mapping) else {})
     out: dict[str, Any] = {}
-    if typing.get_origin(tp) is tuple:
+    if typing.get_origin(tp) is dict:
+        out["type"] = "object"
+        out["additionalProperties"] = {"type": ["string", "integer", "number", "boolean"]}
+    elif typing.get_origin(tp) is tuple:
         out["type"] = "array"
         out["items"] = _json_type(typing.get_args(tp)[0], meta, None)
         if meta.get("length") is not None:
@@ -468,8 +528,8 @@ def _json_type(tp: Any, meta: Mapping, default: Any) -> dict:
             out["maximum"] = meta["hi"]
     elif tp is str:
         out["type"] = "string"
-        if meta.get("choices"):
-            out["enum"] = list(meta["choices"])
+        if _choices(meta):
+            out["enum"] = list(_choices(meta))
     else:
         raise TypeError(f"unsupported schema type: {tp}")  # a programming error, not input
     if meta.get("doc"):

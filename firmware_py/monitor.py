@@ -30,6 +30,7 @@ from rich.text import Text
 
 from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
                                SUSP_STATUS, E2EReceiver, E2EStatus, FrameDecoder, load_database)
+from firmware_py.bus import BusOpenError, add_bus_arguments, bus_spec_from_args, open_bus
 from firmware_py.sdnotify import read_status_file
 from firmware_py.types import CORNERS, ControllerState, ControlMode
 
@@ -357,8 +358,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m firmware_py monitor",
                                      description="Live view of the suspension controller's CAN traffic.")
     parser.add_argument("--config", help="configuration file (bus defaults come from [bus])")
-    parser.add_argument("--interface", help="python-can interface (default: config bus.interface)")
-    parser.add_argument("--channel", help="CAN channel (default: config bus.channel)")
+    add_bus_arguments(parser)
     parser.add_argument("--refresh-hz", type=float, default=4.0, help="redraws per second (default 4)")
     parser.add_argument("--once", action="store_true",
                         help="listen for --duration seconds, print one snapshot and exit")
@@ -383,21 +383,15 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
     config = load_config(args.config)
-    interface = args.interface or config.bus.interface
-    channel = args.channel or config.bus.channel
-    if interface not in can.VALID_INTERFACES:
-        print(f"error: unknown CAN interface {interface!r}: give --interface one of "
-              f"{', '.join(sorted(can.VALID_INTERFACES))}", file=sys.stderr)
-        return EXIT_USAGE
+    spec = bus_spec_from_args(config, args)   # a bad interface: ConfigError, exit 2
     try:
-        bus = can.Bus(interface=interface, channel=channel, bitrate=config.bus.bitrate)
-    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+        bus = open_bus(spec)
+    except BusOpenError as exc:
         if args.verbose:
             raise
-        print(f"error: cannot open CAN bus {interface}:{channel}: {exc}: check --interface and "
-              "--channel (is the interface up?)", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return EXIT_BUS_ERROR
-    state = MonitorState(title=f"susp-controller monitor — {interface}:{channel}")
+    state = MonitorState(title=f"susp-controller monitor — {spec.interface}:{spec.channel or '(default channel)'}")
     console = Console()
     with bus:
         if args.once:

@@ -62,6 +62,7 @@ from can.io.blf import (BLFParseError, CAN_ERROR_EXT, CAN_FD_MESSAGE, CAN_FD_MES
                         CAN_MESSAGE2, LOG_CONTAINER, LOG_CONTAINER_STRUCT, NO_COMPRESSION,
                         OBJ_HEADER_BASE_STRUCT, ZLIB_DEFLATE)
 
+from firmware_py import canlog
 from firmware_py.codec import FrameDecoder, load_database, sent_frame_ids
 from firmware_py.types import ControllerState, ControlMode
 
@@ -197,11 +198,7 @@ def _open_binary(path: Path):
     return open(path, "rb", buffering=1 << 20)
 
 
-def _format_suffix(path: Path) -> str:
-    suffixes = [s.lower() for s in path.suffixes]
-    if suffixes and suffixes[-1] == ".gz" and len(suffixes) >= 2:
-        return suffixes[-2]
-    return suffixes[-1] if suffixes else ""
+_format_suffix = canlog.format_suffix
 
 
 # ------------------------------------------------------------------------------------------
@@ -969,10 +966,6 @@ EXIT_USAGE = 2       # bad arguments or configuration: a missing input, a suffix
                      # cannot read or write, an optional package the format needs, a damaged file
 EXIT_IO = 3          # the input cannot be read or the output written (permissions, disk, ...)
 
-# Formats whose python-can reader or writer needs a package python-can does not depend on.
-OPTIONAL_FORMAT_PACKAGES = {".mf4": ("asammdf", "python-can[mf4]")}
-
-
 class ReplayUsageError(ValueError):
     """A bad input the user can fix; its text is the one line to print."""
 
@@ -980,18 +973,9 @@ class ReplayUsageError(ValueError):
 def _check_format(path: Path, role: str, supported) -> None:
     """Refuses, before anything is read or written, a suffix python-can has no reader or writer
     for and a format whose optional package is missing."""
-    import importlib.util  # noqa: PLC0415
-
-    kind = _format_suffix(path)
-    known = sorted(set(supported) | {".log"})
-    if kind not in known:
-        raise ReplayUsageError(
-            f"{path}: unknown {role} log format {kind or '(no suffix)'!r}: give the file one of "
-            f"the suffixes {', '.join(known)} (text formats may end in .gz)")
-    needed = OPTIONAL_FORMAT_PACKAGES.get(kind)
-    if needed and importlib.util.find_spec(needed[0]) is None:
-        raise ReplayUsageError(f"{path}: {kind} needs the package {needed[0]}, which is not "
-                               f"installed: pip install '{needed[1]}' (or {needed[0]})")
+    problem = canlog.log_format_problem(path, role, supported)
+    if problem is not None:
+        raise ReplayUsageError(problem)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:

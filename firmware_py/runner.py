@@ -1,7 +1,7 @@
 """``python -m firmware_py run``: the controller on a CAN bus at 100 Hz.
 
-    python -m firmware_py run [--config FILE] [--interface socketcan|virtual|udp_multicast]
-        [--channel CH] [--mode safe|sky-cg|sky-ra] [--trigger clock|sensor|frame|lockstep] [--duration S]
+    python -m firmware_py run [--config FILE] [-i INTERFACE] [-c CHANNEL] [-b BITRATE] [--fd]
+        [--data-bitrate N] [--bus-kwargs NAME=VALUE ...] [--mode safe|sky-cg|sky-ra] [--trigger clock|sensor|frame|lockstep] [--duration S]
         [--log FILE] [--log-all] [--log-rotate-bytes N] [--listen-only] [--scenario demo] [--lock-memory]
         [--status-file PATH]
 
@@ -94,7 +94,8 @@ import can
 import numpy as np
 
 from firmware_py import canlog, sdnotify, startup
-from firmware_py.bus import BusOpenError, drop_delta, open_bus, read_drop_counters, resolve_bus_spec
+from firmware_py.bus import (BusOpenError, add_bus_arguments, bus_spec_from_args, drop_delta, open_bus,
+                             read_drop_counters)
 from firmware_py.bus_session import (BUS_REOPEN_INTERVAL_S, RECEIVE_BACKOFF_MAX_S,  # noqa: F401
                                      RECEIVE_BACKOFF_MIN_S, BusSession, ReceiveQueue,
                                      ReceiveThreadCrashed, device_gone)
@@ -113,6 +114,7 @@ log = logging.getLogger("firmware_py.runner")
 # Exit statuses of ``run`` (2, a configuration error, comes from ``firmware_py.__main__``).
 EXIT_OK = 0            # stopped by SIGTERM/SIGINT or --duration
 EXIT_CRASH = 1         # an exception in the loop: fail-safe sent, logs flushed, then this
+EXIT_USAGE = 2         # bad arguments or configuration (e.g. a --log suffix python-can cannot write)
 EXIT_BUS_ERROR = 3     # the bus or the frame log could not be opened
 EXIT_INTERRUPTED = 130  # KeyboardInterrupt (a SIGINT before the handlers were installed)
 SCENARIOS = ("demo",)
@@ -331,8 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m firmware_py run",
                                 description="Run the suspension controller on a CAN bus.")
     p.add_argument("--config", help="TOML file merged over the shipped defaults")
-    p.add_argument("--interface", choices=("socketcan", "virtual", "udp_multicast"))
-    p.add_argument("--channel")
+    add_bus_arguments(p)
     p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra", "comfort-ra"),
                    help="mode until a SUSP_MODE_REQ arrives (default: controller.default_mode)")
     p.add_argument("--trigger", choices=("clock", "sensor", "frame", "lockstep"), default="clock")
@@ -570,7 +571,7 @@ class Runner:
         mode = ControlMode.from_cli(args.mode) if args.mode else None
         self.core = ControllerCore(config, mode)
         self._restore_learnt_state()
-        self.spec = spec = resolve_bus_spec(config, args.interface, args.channel)
+        self.spec = spec = bus_spec_from_args(config, args)
         stamp = ((lambda msg: time.monotonic()) if args.trigger in MONOTONIC_TRIGGERS
                  else (lambda msg: msg.timestamp))
         # Below the recovery debounce: a persisting receive error keeps the controller SAFE.
@@ -711,7 +712,7 @@ class Runner:
             rt_info["warnings"] = list(self.realtime_warnings)
         report = startup.startup_report(
             config, {"interface": spec.interface, "channel": spec.channel,
-                     "bitrate": config.bus.bitrate, "source": spec.source}, rt_info)
+                     "bitrate": spec.kwargs.get("bitrate"), "source": spec.source}, rt_info)
         report["logging"] = startup.logging_info(self.args.log, config.logging)
         report["learnt_state"] = self.learnt_state.status() if self.learnt_state is not None else None
         if self.args.log:
@@ -946,6 +947,10 @@ class Runner:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    problem = args.log and canlog.log_format_problem(args.log, "frame")
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     overrides = (None if args.log_rotate_bytes is None
                  else {"logging": {"rotate_max_bytes": args.log_rotate_bytes}})
     config = load_config(args.config, overrides)

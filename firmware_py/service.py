@@ -78,13 +78,27 @@ def default_service_cpu() -> int:
     return max(os.sched_getaffinity(0))
 
 
+def service_bus(config):
+    """The bus the service will open: the configuration's ``[bus]``, or python-can's
+    configuration on this machine when ``[bus] interface = ""`` (render on the target). None when
+    neither names an interface."""
+    from firmware_py.bus import resolve_bus_spec  # noqa: PLC0415
+    try:
+        return resolve_bus_spec(config)
+    except ConfigError:
+        return None
+
+
 def bus_warning(config) -> str | None:
     """Why the configured bus cannot serve a vehicle, or None when it can."""
-    bus = config.bus
-    if bus.interface not in NON_VEHICLE_INTERFACES:
+    spec = service_bus(config)
+    fix = 'set [bus] interface = "socketcan" and channel = "can0" (or your adapter) in the configuration'
+    if spec is None:
+        return f"[bus] names no CAN interface and python-can's configuration gives none: {fix}"
+    if spec.interface not in NON_VEHICLE_INTERFACES:
         return None
-    return (f"[bus] interface = {bus.interface!r} (channel {bus.channel!r}) reaches no vehicle: "
-            f"set [bus] interface = \"socketcan\" and channel = \"can0\" (or your adapter) in the configuration")
+    return (f"[bus] interface = {spec.interface!r} (channel {spec.channel!r}, from {spec.source}) "
+            f"reaches no vehicle: {fix}")
 
 
 def _realtime_lines(config, service_cpu: int | None) -> tuple[str, str]:
@@ -116,12 +130,13 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
     if watchdog_s < 20 * config.runtime.period_s:
         raise ConfigError("--watchdog-sec", watchdog_s,
                           f"must be at least 20 control periods ({20 * config.runtime.period_s:g} s)")
-    bus = config.bus
-    if bus.interface == "socketcan":
-        device = _device_unit(bus.channel)
+    bus = service_bus(config)
+    interface, channel = (bus.interface, bus.channel) if bus is not None else ("(none)", "")
+    if interface == "socketcan" and channel:
+        device = _device_unit(channel)
         bus_lines = f"After={device}\nBindsTo={device}"
     else:
-        bus_lines = f"# bus {bus.interface}:{bus.channel} has no device unit to wait for"
+        bus_lines = f"# bus {interface}:{channel} has no device unit to wait for"
     realtime_lines, cpu_line = _realtime_lines(config, service_cpu)
     user_lines = (f"User={user}" if user else
                   "# No fixed account: a transient system user owns the log directory\nDynamicUser=yes")
@@ -133,7 +148,7 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
     if not config.estimator.state_file:
         args += ["--state-file", LEARNT_STATE_PATH]
     fields = {
-        "CHANNEL": f"{bus.interface}:{bus.channel}",
+        "CHANNEL": f"{interface}:{channel}",
         "BUS_DEPENDENCY_LINES": bus_lines,
         "PYTHON": _systemd_quote(python or sys.executable),
         "CONFIG": _systemd_quote(str(Path(config_path).absolute())),

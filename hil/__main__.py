@@ -65,10 +65,13 @@ def _run_parser(sub) -> None:
     p.add_argument("--vehicle", default="nominal",
                    help="the plant's vehicle as built: nominal | mismatch | a TOML file (plant_sim/params.py)")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--bus", choices=BUSES, default="virtual")
-    p.add_argument("--channel", default=None,
-                   help="bus channel (default: a private virtual channel, the udp_multicast "
-                        "default group, or vcan0 for socketcan)")
+    from firmware_py.bus import add_bus_arguments  # noqa: PLC0415
+    add_bus_arguments(p, defaults_from="virtual: plant and controller in this process, lockstep; "
+                      "any other interface: plant and controller as separate processes, both given "
+                      "these arguments over the configuration's [bus]; channel default: a private "
+                      "virtual channel, the udp_multicast default group, vcan0 for socketcan")
+    p.add_argument("--bus", choices=BUSES, default=None, dest="deprecated_bus",
+                   help="deprecated spelling of --interface")
     p.add_argument("--realtime", action="store_true",
                    help="separate processes only: controller on a wall-clock trigger (--trigger), "
                         "plant in real time (default: lockstep on frames)")
@@ -186,7 +189,15 @@ def _dispatch(argv: list[str]) -> int:
         return 2
 
     if args.verb == "run":
+        from firmware_py.bus import BusOpenError, bus_options  # noqa: PLC0415
         from hil.harness import run_closed_loop  # noqa: PLC0415
+        if args.deprecated_bus is not None:
+            print("warning: --bus is deprecated: give --interface (-i) instead", file=sys.stderr)
+            if args.interface is None:
+                args.interface = args.deprecated_bus
+        args.interface = args.interface or "virtual"
+        options = bus_options(args)
+        interface, channel = options.pop("interface"), options.pop("channel", None)
         from plant_sim.tracks import TRACKS  # noqa: PLC0415
         if args.track not in TRACKS:
             print(f"error: unknown track {args.track!r}: give --track one of {', '.join(TRACKS)} "
@@ -204,7 +215,7 @@ def _dispatch(argv: list[str]) -> int:
             from hil.faults import (FaultInjector, FaultSpecError, parse_fault,  # noqa: PLC0415
                                     process_faults as for_processes)
             try:
-                if args.bus == "virtual":
+                if interface == "virtual":
                     specs = [parse_fault(text) for text in args.fault]
                     process_faults = [f for f in specs if f.kind == "kill-restart"]
                     frame_faults = [f for f in specs if f.kind != "kill-restart"]
@@ -225,14 +236,18 @@ def _dispatch(argv: list[str]) -> int:
                 return 2
         try:
             metrics = run_closed_loop(config, args.controller, args.track, args.speed_kmh, args.duration,
-                                      args.seed, bus=args.bus, channel=args.channel,
+                                      args.seed, bus=interface, channel=channel,
                                       realtime=args.realtime, settle_s=args.settle, out_dir=args.out,
                                       tap=tap, process_faults=process_faults, vehicle=args.vehicle,
-                                      join_at_s=args.join_at, trigger=args.trigger or "clock")
+                                      join_at_s=args.join_at, trigger=args.trigger or "clock",
+                                      bus_options=options)
+        except BusOpenError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 3
         except OSError as exc:
-            return _bus_or_io_error(exc, args)
+            return _bus_or_io_error(exc, interface, channel)
         print(json.dumps(_headline(metrics), indent=1))
-        truth = ", truth.npz" if args.bus == "virtual" else ""
+        truth = ", truth.npz" if interface == "virtual" else ""
         print(f"wrote {args.out}/metrics.json, can.log, report.png{truth}")
         return 0
     if args.verb == "compare":
@@ -267,14 +282,14 @@ def _dispatch(argv: list[str]) -> int:
     return 2
 
 
-def _bus_or_io_error(exc: OSError, args) -> int:
+def _bus_or_io_error(exc: OSError, interface: str, channel: str | None) -> int:
     """One line for what the run could not open: its output directory or its bus (exit 3)."""
     if exc.filename is not None:
         print(f"error: {exc.filename}: {exc.strerror or exc}: give --out a writable directory",
               file=sys.stderr)
     else:
-        print(f"error: cannot open CAN bus {args.bus}:{args.channel or 'default channel'}: {exc}: "
-              "check --bus and --channel (is the interface up?)", file=sys.stderr)
+        print(f"error: cannot open CAN bus {interface}:{channel or '(default channel)'}: {exc}: "
+              "check -i/--interface and -c/--channel (is the interface up?)", file=sys.stderr)
     return 3
 
 

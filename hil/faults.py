@@ -27,7 +27,7 @@ How frames are modified:
   ``firmware_py.runner.Runner.send`` does);
 - ``kill-restart`` (the controller process killed with SIGKILL at T and a new one started at
   T + DURATION) acts on processes, not frames: ``hil.processes`` carries it out on separate-process
-  buses (``--bus udp_multicast`` or ``socketcan``), the virtual harness (``hil.harness``) drops its
+  buses (``--interface udp_multicast`` or ``socketcan``), the virtual harness (``hil.harness``) drops its
   in-process controller and starts a fresh one, and ``kill_restart_report`` evaluates it; the
   frame injector refuses it.
 
@@ -489,12 +489,12 @@ def _rounded(x: float | None) -> float | None:
 
 def process_faults(specs: Iterable[FaultSpec | str]) -> list[FaultSpec]:
     """The faults a separate-process run can carry out (``kill-restart``); any other kind is a
-    FaultSpecError naming it (the frame-level faults need the in-process tap: ``--bus virtual``)."""
+    FaultSpecError naming it (the frame-level faults need the in-process tap: ``--interface virtual``)."""
     out = [f if isinstance(f, FaultSpec) else parse_fault(f) for f in specs]
     for f in out:
         if f.info.virtual_only:
             raise FaultSpecError(f"fault {(f.text or f.kind)!r}: frame-level faults are injected by the "
-                                 "in-process tap; use --bus virtual (across processes only "
+                                 "in-process tap; use --interface virtual (across processes only "
                                  "kill-restart is available)")
     return out
 

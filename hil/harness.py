@@ -231,7 +231,8 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                     channel: str | None = None, realtime: bool = False, settle_s: float | None = None,
                     out_dir: Path | str, tap: Tap | None = None, process_faults=(),
                     write_report: bool = True, vehicle: str = "nominal", start_at_rest: bool = True,
-                    join_at_s: float | None = None, trigger: str = "clock") -> dict:
+                    join_at_s: float | None = None, trigger: str = "clock",
+                    bus_options: dict | None = None) -> dict:
     """One run; returns the metrics (also written to ``out_dir/metrics.json``). ``tap``: frame
     faults in the virtual harness; ``process_faults``: ``kill-restart`` FaultSpecs for separate
     processes (``hil.faults.process_faults``). ``config`` is the controller's; the plant is the
@@ -248,7 +249,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
     from plant_sim.vehicle import drive_profile  # noqa: PLC0415
     check_controller(controller)
     if fixed_current_of(controller) is not None and bus != "virtual":
-        raise ValueError(f"{controller}: a fixed setting runs on the virtual bus (--bus virtual)")
+        raise ValueError(f"{controller}: a fixed setting runs on the virtual bus (--interface virtual)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     track_obj, speed, on_track = resolve_run(track, speed_kmh, duration_s, seed)
@@ -265,7 +266,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
 
     if bus == "virtual":
         if realtime:
-            raise ValueError("--realtime needs separate processes (--bus udp_multicast or socketcan)")
+            raise ValueError("--realtime needs separate processes (--interface udp_multicast, socketcan, ...)")
         from hil.truth import TruthRecorder  # noqa: PLC0415
         if process_faults and controller not in ACTIVE_CONTROLLERS:
             raise ValueError(f"{process_faults[0].text or process_faults[0].kind}: a passive run has no controller")
@@ -289,7 +290,7 @@ def run_closed_loop(config, controller: str, track: str, speed_kmh: float | None
                                                    log_path=log_path, out_dir=out_dir,
                                                    faults=process_faults, vehicle=str(vehicle),
                                                    start_at_rest=start_at_rest, join_at_s=join_at_s,
-                                                   trigger=trigger)
+                                                   trigger=trigger, bus_options=bus_options)
         timing_kwargs = {"timing_basis": TIMING_BASIS_PROCESSES if realtime else TIMING_BASIS_PROCESSES_LOCKSTEP}
         (out_dir / "timing_wallclock.json").write_text(json.dumps(processes.pop("wallclock"), indent=1), "utf-8")
         lockstep = {"processes": processes}

@@ -1,9 +1,13 @@
-"""Plant and controller as separate processes on a real bus (udp_multicast or socketcan).
+"""Plant and controller as separate processes on a real bus (udp_multicast, socketcan or any
+python-can interface both processes can open).
 
-    python -m firmware_py run --interface BUS --channel CH --mode M --trigger lockstep|clock|sensor
-        --log DIR/controller.log
-    python -m plant_sim run --interface BUS --channel CH --track T ... --lockstep|--realtime
-        --metrics-out DIR/plant.npz
+    python -m firmware_py run -i INTERFACE -c CHANNEL [-b ...] [--bus-kwargs ...] --mode M
+        --trigger lockstep|clock|sensor --log DIR/controller.log
+    python -m plant_sim run -i INTERFACE -c CHANNEL [-b ...] [--bus-kwargs ...] --track T ...
+        --lockstep|--realtime --metrics-out DIR/plant.npz
+
+Both get the same bus arguments (``firmware_py.bus.bus_argv``: the command line's over the
+configuration's ``[bus]``), and so does this process's listener.
 
 Across processes a frame's timestamp is the *receiver's* wall-clock time, so the two sides need
 another common time base:
@@ -147,13 +151,15 @@ class _Listener(can.Listener):
             self.writer.stop()
 
 
-def open_listener_bus(interface: str, channel: str, receive_buffer_bytes: int) -> can.BusABC:
-    """A receive-only view of the channel with the same enlarged socket buffer as the controller."""
-    from firmware_py.bus import set_receive_buffer  # noqa: PLC0415
-    kwargs = {"interface": interface, "channel": channel}
-    if interface == "udp_multicast":
+def open_listener_bus(options: dict, receive_buffer_bytes: int) -> can.BusABC:
+    """A receive-only view of the bus ``options`` (``firmware_py.bus.bus_options`` shape) with
+    the same enlarged socket buffer as the controller."""
+    from firmware_py.bus import BusSpec, open_bus, set_receive_buffer  # noqa: PLC0415
+    kwargs = {k: v for k, v in options.items() if k not in ("interface", "channel", "bus_kwargs")}
+    kwargs.update(options.get("bus_kwargs") or {})
+    if options["interface"] == "udp_multicast":
         kwargs["receive_own_messages"] = False
-    bus = can.Bus(**kwargs)
+    bus = open_bus(BusSpec(options["interface"], options.get("channel") or "", "hil run", kwargs))
     set_receive_buffer(bus, receive_buffer_bytes)
     return bus
 
@@ -298,6 +304,7 @@ class _KillRestart(threading.Thread):
 def run_separate_processes(config, controller: str, track: str, speed_kmh: float, duration_s: float,
                            seed: int, *, bus: str, channel: str | None, realtime: bool,
                            log_path: Path, out_dir: Path, faults=(), vehicle: str = "nominal",
+                           bus_options: dict | None = None,
                            start_at_rest: bool = True, join_at_s: float | None = None,
                            trigger: str = "clock") -> tuple[RunRecord, dict]:
     """One run; returns the plant's record and what the processes reported (``info``; its
@@ -306,10 +313,16 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
     ``join_at_s``: the controller process is started only once the plant's simulation time has
     reached it (``info["join"]``: when it was started; its READY takes some wall time, during
     which the plant paces on without it). ``trigger``: the controller's in a ``realtime`` run
-    (``clock`` or ``sensor``); a lockstep run always uses the lockstep trigger."""
+    (``clock`` or ``sensor``); a lockstep run always uses the lockstep trigger. ``bus_options``:
+    the command line's other bus arguments (bitrate, fd, data_bitrate, timing, bus_kwargs),
+    merged over the configuration's ``[bus]`` and given alike to the plant, the controller and
+    this process's listener."""
     if trigger not in REALTIME_TRIGGERS:
         raise ValueError(f"trigger {trigger!r}: give one of {', '.join(REALTIME_TRIGGERS)}")
-    channel = channel or DEFAULT_CHANNELS[bus]
+    from firmware_py.bus import bus_argv, forwarded_bus_options  # noqa: PLC0415
+    channel = channel or DEFAULT_CHANNELS.get(bus)
+    options = forwarded_bus_options(config, dict(bus_options or {}, interface=bus, channel=channel))
+    bus_words = bus_argv(options)
     npz_path = out_dir / "plant.npz"
     config_args = ["--config", config.source] if config.source != "<defaults>" else []
     active = controller in MODE_REQ
@@ -320,7 +333,7 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
         raise ValueError("--join-at: a passive run has no controller to start")
     if join_at_s is not None and any(f.start_s <= join_at_s for f in faults):
         raise ValueError("a kill-restart must come after the controller's join time")
-    plant_cmd = [sys.executable, "-m", "plant_sim", "run", "--interface", bus, "--channel", channel,
+    plant_cmd = [sys.executable, "-m", "plant_sim", "run", *bus_words,
                  "--track", track, "--speed-kmh", repr(speed_kmh), "--duration", repr(duration_s),
                  "--seed", str(seed), "--damper", PLANT_DAMPER[controller],
                  "--realtime" if realtime else "--lockstep", "--lockstep-timeout", repr(LOCKSTEP_TIMEOUT_S),
@@ -328,11 +341,11 @@ def run_separate_processes(config, controller: str, track: str, speed_kmh: float
                  *([] if start_at_rest else ["--at-speed"])]
     if active:
         plant_cmd += ["--mode-req", MODE_REQ[controller]]
-    ctrl_cmd = [sys.executable, "-m", "firmware_py", "run", "--interface", bus, "--channel", channel,
+    ctrl_cmd = [sys.executable, "-m", "firmware_py", "run", *bus_words,
                 "--mode", controller, "--trigger", trigger if realtime else "lockstep", "-q", *config_args]
 
     set_clock = None if realtime else SensorSetClock(config.runtime.period_s, config.plant.sensor_phase_s)
-    listener_bus = open_listener_bus(bus, channel, config.bus.receive_buffer_bytes)
+    listener_bus = open_listener_bus(options, config.bus.receive_buffer_bytes)
     listener = _Listener(log_path, sent_frame_ids(), set_clock, sensor_phase_s=config.plant.sensor_phase_s)
     notifier = can.Notifier(listener_bus, [listener], timeout=0.05)
     controllers = None

@@ -105,15 +105,18 @@ class BusUnavailable(RuntimeError):
 
 
 def _open_bus(args, receive_buffer_bytes: int):
-    import can  # noqa: PLC0415
-    kwargs = {"interface": args.interface, "channel": args.channel}
-    if args.interface == "udp_multicast":
-        kwargs["receive_own_messages"] = False
+    """The bus from python-can's own arguments (``can.cli``); without ``--interface``, python-can's
+    configuration (can.rc, CAN_INTERFACE, ~/.canrc) names it."""
+    import argparse  # noqa: PLC0415
+    import can.cli  # noqa: PLC0415
+    extra = {"receive_own_messages": False} if getattr(args, "interface", None) == "udp_multicast" else {}
     try:
-        bus = can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise BusUnavailable(f"cannot open CAN bus {args.interface}:{args.channel}: {exc}: "
-                             "check --interface and --channel (is the interface up?)") from exc
+        bus = can.cli.create_bus_from_namespace(args, **extra)
+    except argparse.ArgumentError as wrapped:
+        exc = wrapped.__cause__ or wrapped
+        where = f"{getattr(args, 'interface', '(python-can configuration)')}:{getattr(args, 'channel', '(default channel)')}"
+        raise BusUnavailable(f"cannot open CAN bus {where}: {' '.join(str(exc).split())}: check "
+                             "-i/--interface, -c/--channel and --bus-kwargs (is the interface up?)") from exc
     set_receive_buffer(bus, receive_buffer_bytes)
     return bus
 
@@ -241,6 +244,11 @@ def _run_realtime(plant, bus, n_cycles: int) -> dict:
             "cycles_late_over_one_period": sum(1 for x in lateness if x >= CYCLE_S)}
 
 
+def _add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    import can.cli  # noqa: PLC0415
+    can.cli.add_bus_arguments(parser, group_title="CAN bus (python-can's arguments; default: python-can's configuration)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m plant_sim", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
@@ -254,8 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
     p = sub.add_parser("run", help="the plant as its own process on a CAN bus")
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
-    p.add_argument("--interface", required=True, choices=("udp_multicast", "socketcan", "virtual"))
-    p.add_argument("--channel", required=True)
+    _add_bus_arguments(p)
     p.add_argument("--track", required=True)
     p.add_argument("--speed-kmh", type=float)
     p.add_argument("--duration", type=float, help="simulated seconds from rest (default: the run-up "

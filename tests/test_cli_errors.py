@@ -86,7 +86,60 @@ def test_verbose_shows_the_traceback_of_a_bus_error():
     assert proc.returncode != 0 and "Traceback" in proc.stderr
 
 
+def test_no_interface_anywhere_is_a_usage_error_naming_the_ways_to_give_one(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env.update(PYTHONPATH=str(ROOT), HOME=str(tmp_path))        # no ~/.canrc either
+    for verb in (("run", "--duration", "0.1"), ("monitor", "--once")):
+        proc = subprocess.run([sys.executable, "-m", "firmware_py", *verb], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == EXIT_USAGE, proc.stderr
+        line = error_line(proc)
+        assert "no CAN interface" in line and "--interface" in line and "[bus] interface" in line
+
+
+@pytest.mark.parametrize("argv", [
+    ("-m", "firmware_py", "run", "-i", "virtual", "--bus-kwargs", "no_equals_sign", "--duration", "0.1"),
+    ("-m", "firmware_py", "monitor", "-i", "virtual", "--bus-kwargs", "=1", "--once"),
+    ("-m", "hil", "run", "-i", "udp_multicast", "--bus-kwargs", "x", "--controller", "passive", "--track",
+     "iso-smooth", "--out", "OUT"),
+    ("-m", "plant_sim", "run", "--track", "iso-smooth", "-i", "virtual", "--bus-kwargs", "port"),
+])
+def test_bad_bus_kwargs_syntax_is_a_usage_error(argv, tmp_path):
+    proc = cli(*(str(tmp_path) if a == "OUT" else a for a in argv))
+    assert proc.returncode == EXIT_USAGE
+    assert "--bus-kwargs" in error_line(proc)
+
+
+@pytest.mark.parametrize("argv", [
+    ("-m", "hil", "run", "-i", "no-such-adapter", "--controller", "passive", "--track", "iso-smooth", "--out", "OUT"),
+    ("-m", "plant_sim", "run", "--track", "iso-smooth", "-i", "no-such-adapter"),
+])
+def test_unknown_interface_of_hil_and_plant_is_a_usage_error(argv, tmp_path):
+    proc = cli(*(str(tmp_path) if a == "OUT" else a for a in argv))
+    assert proc.returncode == EXIT_USAGE
+    line = error_line(proc)
+    assert "no-such-adapter" in line and "pcan" in line and "socketcan" in line
+
+
+def test_unknown_interface_in_the_configuration_is_a_usage_error(tmp_path):
+    config = tmp_path / "bus.toml"
+    config.write_text('[bus]\ninterface = "no-such-adapter"\n')
+    proc = cli("-m", "firmware_py", "run", "--config", str(config), "--duration", "0.1")
+    assert proc.returncode == EXIT_USAGE
+    line = error_line(proc)
+    assert "bus.interface" in line and "no-such-adapter" in line and "pcan" in line
+
+
 # -- log files -----------------------------------------------------------------------------------
+def test_run_with_an_unknown_log_suffix_is_a_usage_error_naming_the_suffixes(tmp_path):
+    out = tmp_path / "out.xyz"
+    proc = cli("-m", "firmware_py", "run", "-i", "virtual", "--log", str(out), "--duration", "0.1")
+    assert proc.returncode == EXIT_USAGE
+    line = error_line(proc)
+    assert line.startswith(f"error: {out}:") and ".asc" in line and ".blf" in line and ".log" in line
+    assert not out.exists()
+
+
 def test_unknown_output_suffix_is_reported_against_the_output(candump_log, tmp_path):
     out = tmp_path / "out.xyz"
     proc = cli("-m", "firmware_py", "replay", str(candump_log), "-o", str(out))
@@ -177,10 +230,10 @@ def test_bad_configuration_key_names_the_key(argv, bad_config, candump_log, tmp_
 
 
 def test_unknown_interface_from_python_cans_configuration_is_a_usage_error(tmp_path):
-    config = tmp_path / "pc.toml"
-    config.write_text("[bus]\nuse_python_can_config = true\n")
-    env = dict(os.environ, PYTHONPATH=str(ROOT), CAN_INTERFACE="no-such-adapter", CAN_CHANNEL="x")
-    proc = subprocess.run([sys.executable, "-m", "firmware_py", "run", "--config", str(config),
+    # the shipped [bus] names no interface: python-can's configuration (here CAN_INTERFACE) does
+    env = dict(os.environ, PYTHONPATH=str(ROOT), CAN_INTERFACE="no-such-adapter", CAN_CHANNEL="x",
+               HOME=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-m", "firmware_py", "run",
                            "--duration", "0.1", "-q"], cwd=tmp_path, env=env, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == EXIT_USAGE
@@ -199,7 +252,7 @@ def test_an_interface_python_can_does_not_know_is_a_configuration_error():
 
 def test_hil_with_an_unusable_channel_is_a_bus_error(tmp_path):
     proc = cli("-m", "hil", "run", "--track", "iso-smooth", "--controller", "passive", "--duration", "0.5",
-               "--bus", "socketcan", "--channel", BAD_CHANNEL, "--out", str(tmp_path / "run"))
+               "--interface", "socketcan", "--channel", BAD_CHANNEL, "--out", str(tmp_path / "run"))
     assert proc.returncode == EXIT_IO
     line = error_line(proc)
     assert BAD_CHANNEL in line and "cannot open CAN bus" in line
@@ -235,7 +288,9 @@ def test_in_process_replay_errors(candump_log, tmp_path, capsys):
 def test_in_process_monitor_errors(capsys):
     from firmware_py import monitor
 
-    assert monitor.main(["--interface", "no-such-adapter", "--once"]) == EXIT_USAGE
+    with pytest.raises(SystemExit) as info:          # python-can's --interface choices
+        monitor.main(["--interface", "no-such-adapter", "--once"])
+    assert info.value.code == EXIT_USAGE
     assert monitor.main(["--interface", "socketcan", "--channel", BAD_CHANNEL, "--once"]) == EXIT_IO
-    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
-    assert len(errors) == 2 and BAD_CHANNEL in errors[1]
+    errors = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert len(errors) == 2 and "no-such-adapter" in errors[0] and BAD_CHANNEL in errors[1]

@@ -13,6 +13,12 @@ from firmware_py.config import ConfigError, _default_tables, json_schema, load_c
 def _violations(schema: dict, value, where: str = "") -> list[str]:
     """The subset of JSON Schema the generator emits, checked by hand (no validator dependency)."""
     kind = schema.get("type")
+    if kind == "object" and "properties" not in schema:    # a free table: [bus.kwargs]
+        if not isinstance(value, dict):
+            return [f"{where}: not a table"]
+        kinds = schema["additionalProperties"]["type"]
+        return [f"{where}.{k}: not a scalar" for k, x in value.items()
+                if all(_violations({"type": t}, x) for t in kinds)]
     if kind == "object":
         if not isinstance(value, dict):
             return [f"{where}: not a table"]
@@ -42,7 +48,7 @@ def _violations(schema: dict, value, where: str = "") -> list[str]:
 
 def _leaves(schema: dict, path=()):
     for name, sub in schema["properties"].items():
-        if sub["type"] == "object":
+        if sub["type"] == "object" and "properties" in sub:
             yield from _leaves(sub, path + (name,))
         else:
             yield path + (name,), sub
@@ -102,3 +108,20 @@ def test_config_schema_verb_prints_the_schema(capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed == json_schema()
     assert printed["$schema"].startswith("https://json-schema.org/")
+
+
+def test_the_bus_table_takes_any_python_can_interface_and_free_keyword_arguments():
+    import can
+    schema = json_schema()["properties"]["bus"]["properties"]
+    assert set(schema["interface"]["enum"]) == {""} | set(can.VALID_INTERFACES)
+    assert {"channel", "bitrate", "fd", "data_bitrate", "kwargs"} <= set(schema)
+    good = {"bus": {"interface": "pcan", "channel": "PCAN_USBBUS1", "fd": True, "data_bitrate": 2_000_000,
+                    "kwargs": {"auto_reset": True, "app_name": "x", "serial": 12, "t": 0.5}}}
+    assert _violations(json_schema(), good) == []
+    bus = load_config(None, overrides=good).bus
+    assert (bus.interface, bus.fd, bus.data_bitrate) == ("pcan", True, 2_000_000)
+    assert bus.kwargs == good["bus"]["kwargs"]
+    for bad in ({"interface": "no-such-adapter"}, {"kwargs": {"serial": [1, 2]}}, {"kwargs": 3}):
+        assert _violations(json_schema(), {"bus": bad}), bad
+        with pytest.raises(ConfigError):
+            load_config(None, overrides={"bus": bad})

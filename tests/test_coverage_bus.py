@@ -27,8 +27,8 @@ def clean_python_can_config(monkeypatch, tmp_path):
 
 
 def _pc_config():
-    return load_config(overrides={"bus": {"use_python_can_config": True, "channel": "tomlchan",
-                                          "bitrate": 250000}})
+    """[bus] names no interface (the shipped default): python-can's configuration decides."""
+    return load_config(overrides={"bus": {"channel": "tomlchan", "bitrate": 250000}})
 
 
 def test_command_line_wins_over_every_configuration(clean_python_can_config, monkeypatch):
@@ -40,7 +40,16 @@ def test_command_line_wins_over_every_configuration(clean_python_can_config, mon
     assert resolve_bus_spec(_pc_config(), "virtual").channel == "tomlchan"
 
 
-def test_environment_variables_are_used_when_enabled(clean_python_can_config, monkeypatch):
+def test_command_line_bus_options_stand_over_the_toml_ones(clean_python_can_config):
+    config = load_config(overrides={"bus": {"interface": "virtual", "fd": True, "data_bitrate": 2_000_000,
+                                            "kwargs": {"serial": 7, "app_name": "toml"}}})
+    spec = resolve_bus_spec(config, bitrate=125000, bus_kwargs={"app_name": "cli", "preserve_timestamps": True})
+    assert spec.source == "configuration file"
+    assert spec.kwargs == {"bitrate": 125000, "fd": True, "data_bitrate": 2_000_000, "serial": 7,
+                           "app_name": "cli", "preserve_timestamps": True}
+
+
+def test_environment_variables_are_used_when_no_interface_is_configured(clean_python_can_config, monkeypatch):
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "envchan")
     spec = resolve_bus_spec(_pc_config())
@@ -52,9 +61,10 @@ def test_environment_variables_are_used_when_enabled(clean_python_can_config, mo
     assert resolve_bus_spec(_pc_config(), channel="clichan").channel == "clichan"
 
 
-def test_can_rc_in_home_is_read_and_its_extra_keys_pass_through(clean_python_can_config):
+@pytest.mark.parametrize("section", ["default", "susp-controller"])
+def test_can_rc_in_home_is_read_and_its_extra_keys_pass_through(clean_python_can_config, section):
     (clean_python_can_config / ".canrc").write_text(
-        "[default]\ninterface = virtual\nchannel = rcchan\nbitrate = 125000\nreceive_own_messages = True\n")
+        f"[{section}]\ninterface = virtual\nchannel = rcchan\nbitrate = 125000\nreceive_own_messages = True\n")
     spec = resolve_bus_spec(_pc_config())
     assert (spec.interface, spec.channel) == ("virtual", "rcchan")
     assert spec.kwargs["bitrate"] == 125000 and spec.kwargs["receive_own_messages"] is True
@@ -66,20 +76,33 @@ def test_python_can_config_without_a_channel_falls_back_to_the_toml(clean_python
     assert (spec.interface, spec.channel) == ("virtual", "tomlchan")
 
 
-def test_python_can_config_is_ignored_when_disabled(clean_python_can_config, monkeypatch):
+def test_python_can_config_is_not_read_when_the_toml_names_an_interface(clean_python_can_config, monkeypatch):
     monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
-    spec = resolve_bus_spec(load_config())
+    spec = resolve_bus_spec(load_config(overrides={"bus": {"interface": "virtual", "channel": "vcan0"}}))
     assert (spec.interface, spec.channel, spec.source) == ("virtual", "vcan0", "configuration file")
 
 
-@pytest.mark.parametrize("interface", [None, "nosuchbackend"])
+@pytest.mark.parametrize("interface, message", [(None, "no CAN interface given: give -i/--interface"),
+                                                ("nosuchbackend", "python-can configuration .* is unusable")])
 def test_unusable_python_can_config_is_one_configuration_error(clean_python_can_config, monkeypatch,
-                                                               interface):
+                                                               interface, message):
     from firmware_py.config import ConfigError
     if interface:
         monkeypatch.setenv("CAN_INTERFACE", interface)
-    with pytest.raises(ConfigError, match="python-can configuration .* is unusable"):
+    with pytest.raises(ConfigError, match=message):
         resolve_bus_spec(_pc_config())
+
+
+def test_bus_argv_gives_a_child_process_the_same_bus():
+    import argparse
+    parser = argparse.ArgumentParser()
+    busmod.add_bus_arguments(parser)
+    options = {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 250000, "fd": True,
+               "data_bitrate": 2000000, "bus_kwargs": {"auto_reset": True, "n": 3, "x": 0.5, "name": "a"}}
+    assert busmod.bus_options(parser.parse_args(busmod.bus_argv(options))) == options
+    timing = can.BitTiming(f_clock=8_000_000, brp=1, tseg1=5, tseg2=2, sjw=1)
+    parsed = parser.parse_args(busmod.bus_argv({"interface": "kvaser", "timing": timing}))
+    assert parsed.timing == timing and parsed.channel is None
 
 
 def test_open_bus_errors_are_one_line_naming_the_bus():

@@ -143,7 +143,13 @@ def _config_file(tmp_path, text=""):
     return path
 
 
-def test_service_print_without_a_config_file_renders_the_defaults_with_a_note(tmp_path, capsys):
+def test_service_print_without_a_config_file_renders_the_defaults_with_a_note(tmp_path, capsys, monkeypatch):
+    import can
+    monkeypatch.setattr(can, "rc", {})                 # no python-can configuration either
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
     missing = tmp_path / "absent.toml"
     assert service.main(["print", "--config", str(missing)]) == 0
     captured = capsys.readouterr()
@@ -152,10 +158,14 @@ def test_service_print_without_a_config_file_renders_the_defaults_with_a_note(tm
     assert "@" not in unit.replace("multi-user.target", "")  # every placeholder filled
     assert f"--config {missing.absolute()}" in unit
     assert f"ExecStart={sys.executable} -m firmware_py run" in unit
-    assert "# warning: [bus] interface = 'virtual'" in captured.err   # the defaults drive no vehicle
+    assert "# warning: [bus] names no CAN interface" in captured.err   # the defaults drive no vehicle
     assert "WatchdogSec=1s" in unit and f"LimitRTPRIO={service.SERVICE_REALTIME_PRIORITY}" in unit
     assert "DynamicUser=yes" in unit and "\nCPUAffinity=" in unit
-    assert "# bus virtual:vcan0 has no device unit" in unit
+    assert "# bus (none): has no device unit" in unit
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")       # python-can's configuration names the bus
+    assert service.main(["print", "--config", str(missing)]) == 0
+    captured = capsys.readouterr()
+    assert "# warning: [bus] interface = 'virtual'" in captured.err and "python-can configuration" in captured.err
 
 
 def test_service_install_refuses_a_missing_configuration(tmp_path):
@@ -218,7 +228,7 @@ def test_service_bad_action_is_an_argparse_error(capsys):
 # start-up report
 # ------------------------------------------------------------------------------------------
 def test_startup_report_hashes_the_config_file_and_the_data_files(tmp_path):
-    cfg_path = _config_file(tmp_path, "[controller]\nzeta_roll = 0.8\n")
+    cfg_path = _config_file(tmp_path, '[controller]\nzeta_roll = 0.8\n[bus]\ninterface = "virtual"\nchannel = "vcan0"\n')
     cfg = load_config(cfg_path)
     rt = startup.current_realtime_info(7, (0,))
     report = startup.startup_report(cfg, startup.bus_info_from(None, cfg.bus), rt)

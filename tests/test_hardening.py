@@ -47,7 +47,7 @@ BROKEN = [
     (("supervision", "timeout_cycles"), 0, ["[1, 100]"]),
     (("supervision", "timeout_cycles"), 2.5, ["integer"]),
     (("runtime", "period_s"), math.inf, ["finite"]),
-    (("bus", "interface"), "pcan", ["socketcan, virtual, udp_multicast"]),
+    (("bus", "interface"), "no-such-adapter", ["socketcan", "pcan", "kvaser", "udp_multicast"]),
     (("logging", "rotate_count"), 0, ["[1, 10000]"]),
     (("plant", "step_hz"), 10.0, ["[500.0, 100000.0]"]),
     (("vehicle", "imu_position_m"), [0.0, 0.0], ["exactly 3 elements"]),

@@ -1,7 +1,7 @@
 """Lockstep across processes: the set-counting trigger, and plant + controller as two processes.
 
 The trigger tests compare call for call with FrameTrigger as the in-process virtual harness
-drives it. The process test runs ``python -m hil run --bus udp_multicast`` for 3 s simulated
+drives it. The process test runs ``python -m hil run --interface udp_multicast`` for 3 s simulated
 (both processes, this one listening) and checks that nothing was lost, that the controller was
 ACTIVE after INIT throughout, and that its DAMPER_CMD sequence equals the virtual run's for the
 same track and seed (bit for bit: same frames in, same ControllerCore calls, same plant).

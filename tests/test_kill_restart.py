@@ -155,7 +155,7 @@ def test_report_of_a_kill_without_restart_has_no_recovery():
 
 def test_only_kill_restart_runs_across_processes():
     assert process_faults(["kill-restart@1+0.2"]) == [parse_fault("kill-restart@1+0.2")]
-    with pytest.raises(FaultSpecError, match="--bus virtual"):
+    with pytest.raises(FaultSpecError, match="--interface virtual"):
         process_faults(["loss-strut@1"])
 
 
@@ -172,6 +172,6 @@ def test_cli_kill_restart_on_the_virtual_bus_restarts_the_in_process_controller(
 def test_cli_refuses_frame_faults_across_processes(tmp_path, capsys):
     from hil.__main__ import main
     code = main(["run", "--controller", "sky-ra", "--track", "iso-smooth", "--duration", "1",
-                 "--bus", "udp_multicast", "--fault", "loss-strut@0.5", "--out", str(tmp_path)])
+                 "--interface", "udp_multicast", "--fault", "loss-strut@0.5", "--out", str(tmp_path)])
     assert code == 2
-    assert "--bus virtual" in capsys.readouterr().err
+    assert "--interface virtual" in capsys.readouterr().err

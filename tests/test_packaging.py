@@ -137,12 +137,25 @@ def test_plant_script_without_the_sim_extra_is_one_line(tmp_path, monkeypatch, c
         monkeypatch.delitem(sys.modules, name)
     for name, value in blocked.items():
         monkeypatch.setitem(sys.modules, name, value)
-    monkeypatch.setattr(sys, "argv", ["susp-plant", "tracks"])
+    monkeypatch.setattr(sys, "argv", ["susp-plant", "modes"])
     assert extras.plant_main() == 2
     assert "needs the [sim] extra: pip install 'susp-controller[sim]'" in capsys.readouterr().err
     monkeypatch.setattr(sys, "argv", ["susp-plant", "--version"])
     assert extras.plant_main() == 0
     assert capsys.readouterr().out == f"susp-plant {firmware_py.__version__}\n"
+
+
+def test_plant_module_version_needs_no_sim_extra(tmp_path):
+    env = _without(tmp_path, "numba")
+    (tmp_path / "scipy").mkdir()
+    (tmp_path / "scipy" / "__init__.py").write_text("raise ModuleNotFoundError('No module named scipy', name='scipy')\n")
+    out = subprocess.run([sys.executable, "-m", "plant_sim", "--version"], capture_output=True, text=True,
+                         env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("susp-plant ") and out.stderr == ""
+    out = subprocess.run([sys.executable, "-m", "plant_sim", "modes"], capture_output=True, text=True,
+                         env=env, timeout=60)
+    assert out.returncode == 2 and "needs the [sim] extra" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_output_into_a_closed_pipe_ends_quietly():

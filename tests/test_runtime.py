@@ -72,14 +72,14 @@ def test_installed_law_controls_in_active_and_fail_safe_on_shutdown():
     assert core.transitions[-1].cause == "shutdown"
 
 
-def test_bus_precedence_cli_then_python_can_config_then_toml(monkeypatch):
+def test_bus_precedence_cli_then_toml_then_python_can_config(monkeypatch):
     from firmware_py.bus import resolve_bus_spec
+    from firmware_py.config import load_config
     monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
     monkeypatch.setenv("CAN_CHANNEL", "239.1.2.3")
-    toml_only = make_config()
-    assert (resolve_bus_spec(toml_only).interface, resolve_bus_spec(toml_only).channel) == ("virtual", "vcan0")
-    from firmware_py.config import load_config
-    pc = load_config(overrides={"bus": {"use_python_can_config": True}})
+    toml = load_config(overrides={"bus": {"interface": "virtual", "channel": "vcan0"}})
+    assert (resolve_bus_spec(toml).interface, resolve_bus_spec(toml).channel) == ("virtual", "vcan0")
+    pc = load_config()     # [bus] interface = "": python-can's configuration names the bus
     spec = resolve_bus_spec(pc)
     assert (spec.interface, spec.channel, spec.source) == ("udp_multicast", "239.1.2.3", "python-can configuration")
     spec = resolve_bus_spec(pc, interface="virtual", channel="cli0")
