@@ -55,7 +55,7 @@ def test_run_on_the_mismatched_vehicle_says_so(tmp_path, capsys):
 
 
 def test_a_trigger_without_realtime_is_one_line_and_exit_2(tmp_path, capsys):
-    code = cli.main(["run", "--controller", "sky-ra", "--track", "iso-smooth", "--bus", "udp_multicast",
+    code = cli.main(["run", "--controller", "sky-ra", "--track", "iso-smooth", "--interface", "udp_multicast",
                  "--trigger", "sensor", "--out", str(tmp_path / "x")])
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
