@@ -475,9 +475,11 @@ def _remove_partials(tasks: list[ReplayTask]) -> None:
 def run_batch(inputs: list[str], out_dir: Path, *, reference_dir: Path | None = None,
               config_path: str | None = None, mode: str | None = None, workers: int | None = None,
               scheduler: str | None = None, retries: int = 2, output_format: str = ".log",
-              time_tolerance_s: float = 1e-6, progress: bool = True, executor=None) -> BatchResult:
+              time_tolerance_s: float = 1e-6, progress: bool = True, executor=None,
+              report: bool = True) -> BatchResult:
     """Replay every log the inputs name into ``out_dir``, skipping those the manifest has done;
-    writes ``report.md`` (and plots). ``executor``: one to use instead of making one."""
+    writes ``report.md`` (and plots; ``report=False``: not). ``executor``: one to use instead of
+    making one."""
     from firmware_py.executor import make_executor, run_ordered  # noqa: PLC0415
 
     started = time.perf_counter()
@@ -527,9 +529,10 @@ def run_batch(inputs: list[str], out_dir: Path, *, reference_dir: Path | None = 
         _remove_partials([tasks[i] for i in todo])
     result = BatchResult([r for r in records if r is not None], skipped,
                          time.perf_counter() - started)
-    from firmware_py.fleet_report import write_report  # noqa: PLC0415
+    if report:
+        from firmware_py.fleet_report import write_report  # noqa: PLC0415
 
-    write_report(out_dir, result.records)
+        write_report(out_dir, result.records)
     return result
 
 

@@ -1151,6 +1151,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="also write the JSON to this file")
     p.add_argument("--strict", action="store_true", help="exit 1 when a target fails")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--fleet", action="store_true",
+                   help="only the fleet section (hil.bench_fleet): replay-batch throughput at 1 and "
+                        "2 workers, scheduler overhead per log; JSON key 'fleet'")
     return p
 
 
@@ -1168,6 +1171,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.fleet:
+        return _fleet_main(config, args)
     cycles = args.cycles or (QUICK_CYCLES if args.quick else DEFAULT_CYCLES)
     minutes = args.replay_minutes or (QUICK_REPLAY_MINUTES if args.quick else DEFAULT_REPLAY_MINUTES)
     result = run_benchmark(config, cycles=cycles, replay_minutes=minutes,
@@ -1178,6 +1183,34 @@ def main(argv: list[str] | None = None) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text + "\n", "utf-8")
     print(text if args.json else format_text(result))
+    return 1 if args.strict and not result["targets_passed"] else 0
+
+
+def _fleet_main(config, args) -> int:
+    from hil import bench_fleet  # noqa: PLC0415
+
+    fleet = bench_fleet.bench_fleet(
+        config, seed=args.seed, progress=not args.quiet,
+        logs=bench_fleet.QUICK_LOGS if args.quick else bench_fleet.DEFAULT_LOGS,
+        log_minutes=(args.replay_minutes or (bench_fleet.QUICK_LOG_MINUTES if args.quick
+                                             else bench_fleet.DEFAULT_LOG_MINUTES)))
+    result = {"fleet": fleet, "targets": {"fleet_scaling_2_workers": fleet["target"]},
+              "targets_passed": fleet["target"]["pass"], "machine": machine_info()}
+    text = json.dumps(result, indent=1)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n", "utf-8")
+    if args.json:
+        print(text)
+    else:
+        runs = fleet["runs"]
+        print("\n".join(
+            [f"fleet: {fleet['logs']} logs of {fleet['log_minutes']:g} min"]
+            + [f"  {name:<16} {r['logs_per_s']:7.2f} logs/s  {r['log_hours_per_wall_hour']:7.0f} h/h  "
+               f"noop {r['noop_task_round_trip_us']:8.0f} us  startup {r['startup_s']:.1f} s"
+               for name, r in runs.items()]
+            + [f"  scaling 2/1: {fleet['scaling_2_over_1']}",
+               f"  overhead per log [ms]: {fleet['overhead_per_log_ms']}"]))
     return 1 if args.strict and not result["targets_passed"] else 0
 
 
