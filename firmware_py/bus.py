@@ -70,6 +70,19 @@ class BusSpec:
 # ------------------------------------------------------------------------------------------------
 # the command line
 # ------------------------------------------------------------------------------------------------
+class BusArgumentParser(argparse.ArgumentParser):
+    """An ArgumentParser whose error about a bus argument also says how to give it (python-can's
+    own message names only the word it could not parse)."""
+
+    HINTS = {"--bus-kwargs": "give NAME=VALUE words, e.g. --bus-kwargs receive_own_messages=True serial=1234"}
+
+    def error(self, message: str):
+        for flag, hint in self.HINTS.items():
+            if f"argument {flag}" in message:
+                message = f"{message}: {hint}"
+        super().error(message)
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser, *, defaults_from: str = "[bus] of the configuration") -> None:
     """python-can's bus arguments on ``parser``; every one of them reads as None when not given
     (python-can leaves them out of the namespace)."""

@@ -30,7 +30,7 @@ from rich.text import Text
 
 from firmware_py.codec import (DAMPER_CMD, IMU_ACCEL, IMU_RATE, STRUT_POS, SUSP_MODE_REQ,
                                SUSP_STATUS, E2EReceiver, E2EStatus, FrameDecoder, load_database)
-from firmware_py.bus import BusOpenError, add_bus_arguments, bus_spec_from_args, open_bus
+from firmware_py.bus import BusArgumentParser, BusOpenError, add_bus_arguments, bus_spec_from_args, open_bus
 from firmware_py.sdnotify import read_status_file
 from firmware_py.types import CORNERS, ControllerState, ControlMode
 
@@ -355,7 +355,7 @@ EXIT_BUS_ERROR = 3   # the bus cannot be opened
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m firmware_py monitor",
+    parser = BusArgumentParser(prog="python -m firmware_py monitor",
                                      description="Live view of the suspension controller's CAN traffic.")
     parser.add_argument("--config", help="configuration file (bus defaults come from [bus])")
     add_bus_arguments(parser)

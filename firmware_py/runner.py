@@ -94,8 +94,8 @@ import can
 import numpy as np
 
 from firmware_py import canlog, sdnotify, startup
-from firmware_py.bus import (BusOpenError, add_bus_arguments, bus_spec_from_args, drop_delta, open_bus,
-                             read_drop_counters)
+from firmware_py.bus import (BusArgumentParser, BusOpenError, add_bus_arguments, bus_spec_from_args,
+                             drop_delta, open_bus, read_drop_counters)
 from firmware_py.bus_session import (BUS_REOPEN_INTERVAL_S, RECEIVE_BACKOFF_MAX_S,  # noqa: F401
                                      RECEIVE_BACKOFF_MIN_S, BusSession, ReceiveQueue,
                                      ReceiveThreadCrashed, device_gone)
@@ -330,7 +330,7 @@ class DemoScenario(threading.Thread):
 # the run
 # ------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m firmware_py run",
+    p = BusArgumentParser(prog="python -m firmware_py run",
                                 description="Run the suspension controller on a CAN bus.")
     p.add_argument("--config", help="TOML file merged over the shipped defaults")
     add_bus_arguments(p)

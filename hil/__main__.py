@@ -133,7 +133,8 @@ def _bound_parser(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m hil", description=__doc__.split("\n\n")[0])
+    from firmware_py.bus import BusArgumentParser  # noqa: PLC0415
+    parser = BusArgumentParser(prog="python -m hil", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     _run_parser(sub)
     _compare_parser(sub)

@@ -107,7 +107,10 @@ def test_no_interface_anywhere_is_a_usage_error_naming_the_ways_to_give_one(tmp_
 def test_bad_bus_kwargs_syntax_is_a_usage_error(argv, tmp_path):
     proc = cli(*(str(tmp_path) if a == "OUT" else a for a in argv))
     assert proc.returncode == EXIT_USAGE
-    assert "--bus-kwargs" in error_line(proc)
+    line = error_line(proc)
+    assert "--bus-kwargs" in line
+    if argv[1] != "plant_sim":            # the plant has python-can's own message only
+        assert "NAME=VALUE" in line
 
 
 @pytest.mark.parametrize("argv", [
