@@ -336,7 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--mode", choices=("safe", "sky-cg", "sky-ra", "comfort-ra"),
                    help="mode until a SUSP_MODE_REQ arrives (default: controller.default_mode)")
-    p.add_argument("--trigger", choices=("clock", "sensor", "frame", "lockstep"), default="clock")
+    p.add_argument("--trigger", choices=("clock", "sensor", "frame", "lockstep"), default="clock",
+                   help="what starts a cycle: clock (10 ms deadlines, default), sensor (the complete "
+                        "sensor set), frame (log time, for replay), lockstep (the HIL plant's sets)")
     p.add_argument("--duration", type=float, help="stop after S seconds (default: run until a signal)")
     p.add_argument("--log", help="frame log; format by extension (.log candump, .asc, .blf)")
     p.add_argument("--listen-only", action="store_true", help="shadow mode: compute, never send")
@@ -353,8 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(overrides estimator.state_file; '' = none)")
     p.add_argument("--lock-memory", action="store_true",
                    help="mlockall: keep every page in RAM (needs CAP_IPC_LOCK or LimitMEMLOCK)")
-    p.add_argument("-v", "--verbose", action="count", default=0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="-vv: the debug log (every frame)")
+    p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     return p
 
 

@@ -64,7 +64,7 @@ def _run_parser(sub) -> None:
                    help="seconds on the track, after the run-up from rest; default: the track's")
     p.add_argument("--vehicle", default="nominal",
                    help="the plant's vehicle as built: nominal | mismatch | a TOML file (plant_sim/params.py)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="random seed of the track and the sensor noise (same seed, same run)")
     from firmware_py.bus import add_bus_arguments  # noqa: PLC0415
     add_bus_arguments(p, defaults_from="virtual: plant and controller in this process, lockstep; "
                       "any other interface: plant and controller as separate processes, both given "
@@ -89,12 +89,12 @@ def _run_parser(sub) -> None:
                    help="start the controller only at T s of simulation time, while the vehicle "
                         "already drives (before it no controller runs)")
     p.add_argument("--config", default=None, help="TOML merged over the defaults")
-    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--out", required=True, type=Path, help="output directory")
 
 
 def _compare_parser(sub) -> None:
     p = sub.add_parser("compare", help="the reference's 12 cases, every controller, vs [T] tables 5-11")
-    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test, not the comparison)")
     p.add_argument("--fixed-currents", type=_current_list, default=None, metavar="A,A,...|none",
                    help="the fixed settings swept for the best-fixed baseline (default 0, 0.25, ... 2 A; "
@@ -105,16 +105,16 @@ def _compare_parser(sub) -> None:
     p.add_argument("--scheduler", default=None,
                    help="'local' (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler; the "
                         "workers write --out, so give an absolute path they share); default: a process pool")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--config", default=None)
+    p.add_argument("--seed", type=int, default=1, help="random seed of the track and the sensor noise (same seed, same run)")
+    p.add_argument("--config", default=None, help="TOML merged over the defaults")
 
 
 def _demo_parser(sub) -> None:
     p = sub.add_parser("demo", help="passive, sky-cg, sky-ra, comfort-ra and the best fixed setting on iso-rough 10 km/h and washboard-asym")
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--jobs", type=int, default=None)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--config", default=None)
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory (default out/demo)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: CPU count)")
+    p.add_argument("--seed", type=int, default=1, help="random seed of the track and the sensor noise (same seed, same run)")
+    p.add_argument("--config", default=None, help="TOML merged over the defaults")
 
 
 def _bound_parser(sub) -> None:
@@ -122,14 +122,14 @@ def _bound_parser(sub) -> None:
     p.add_argument("--track", required=True, help="track name (python -m plant_sim tracks)")
     p.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
     p.add_argument("--duration", type=float, default=None, help="seconds; default: the track's")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="random seed of the track and the sensor noise (same seed, same run)")
     p.add_argument("--window", type=float, default=None, help="receding-horizon window [s] (default 4)")
     p.add_argument("--commit", type=float, default=None, help="part of each window kept [s] (default 3)")
     p.add_argument("--initial-current", type=float, default=None, help="solver start guess [A] (default mid-range)")
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
     p.add_argument("--vehicle", default="nominal", help="plant_sim vehicle preset or TOML (default nominal)")
     p.add_argument("--config", default=None, help="TOML merged over the defaults")
-    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--out", required=True, type=Path, help="output directory")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1141,7 +1141,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"simulated seconds per plant run (default {PLANT_SECONDS:g}, --quick {QUICK_PLANT_SECONDS:g})")
     p.add_argument("--repeats", type=int, default=DEFAULT_REPEATS,
                    help="replay/baseline pairs and plant runs (medians are reported)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="seed of the benchmark inputs")
     p.add_argument("--config", default=None, help="TOML merged over the defaults "
                    "(runtime.realtime_priority, runtime.cpu_affinity, runtime.gc_freeze apply)")
     p.add_argument("--priority", type=int, default=None,

@@ -204,9 +204,9 @@ def join_experiment(config, *, track: str = "iso-rough", speed_kmh: float | None
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hil join", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--track", default="iso-rough")
-    parser.add_argument("--speed-kmh", type=float, default=None)
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--track", default="iso-rough", help="track name (default iso-rough; python -m plant_sim tracks)")
+    parser.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
+    parser.add_argument("--seed", type=int, default=1, help="random seed of the track and the sensor noise (same seed, same run)")
     parser.add_argument("--join", type=float, action="append", default=None, metavar="T",
                         help=f"join time in s (repeatable; default {' '.join(f'{j:g}' for j in DEFAULT_JOINS_S)})")
     parser.add_argument("--delay", type=float, default=DEFAULT_DELAY_S, help="window start after the join [s]")
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                              "last periodic write left")
     parser.add_argument("--learnt-state-only", action="store_true",
                         help="--learnt-state without the drives that have no state file")
-    parser.add_argument("--config", default=None)
+    parser.add_argument("--config", default=None, help="TOML merged over the defaults")
     parser.add_argument("--out", type=Path, default=None, help="directory for join.json")
     args = parser.parse_args(argv)
     from firmware_py.config import ConfigError, load_config  # noqa: PLC0415

@@ -253,26 +253,28 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m plant_sim", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
     p = sub.add_parser("tracks", help="list the test tracks")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON")
     vehicle_help = f"the vehicle as built: {' | '.join(PRESETS)} or a TOML file (default {DEFAULT_VEHICLE})"
     p = sub.add_parser("modes", help="undamped natural frequencies of the linearised plant")
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON")
     p = sub.add_parser("calibrate", help="fit spring, tire and inertias to the reference frequencies")
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
     p = sub.add_parser("run", help="the plant as its own process on a CAN bus")
     p.add_argument("--vehicle", default=DEFAULT_VEHICLE, help=vehicle_help)
     _add_bus_arguments(p)
-    p.add_argument("--track", required=True)
-    p.add_argument("--speed-kmh", type=float)
+    p.add_argument("--track", required=True, help="track name (python -m plant_sim tracks)")
+    p.add_argument("--speed-kmh", type=float, help="default: the track's speed")
     p.add_argument("--duration", type=float, help="simulated seconds from rest (default: the run-up "
                    "plus the track's duration)")
     p.add_argument("--at-speed", action="store_true",
                    help="start at speed on the track's start instead of at rest before it")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the track and the sensor noise")
     p.add_argument("--damper", default="semi-active",
-                   choices=("semi-active", "passive", "passive-ride", "passive-handling"))
-    p.add_argument("--mode-req", default="SKYHOOK_RA", choices=codec.mode_request_names())
+                   choices=("semi-active", "passive", "passive-ride", "passive-handling"),
+                   help="semi-active: driven by DAMPER_CMD (default); passive*: fixed characteristics")
+    p.add_argument("--mode-req", default="SKYHOOK_RA", choices=codec.mode_request_names(),
+                   help="the mode the plant's SUSP_MODE_REQ asks for (default SKYHOOK_RA)")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--lockstep", action="store_true", help="one step per DAMPER_CMD (default)")
     pace.add_argument("--realtime", action="store_true", help="paced by the wall clock")
