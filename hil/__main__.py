@@ -199,6 +199,9 @@ def _dispatch(argv: list[str]) -> int:
         args.interface = args.interface or "virtual"
         options = bus_options(args)
         interface, channel = options.pop("interface"), options.pop("channel", None)
+        if interface == "virtual" and options:
+            print(f"warning: {', '.join('--' + k.replace('_', '-') for k in options)}: the in-process "
+                  "virtual run has no adapter to give them to (ignored)", file=sys.stderr)
         from plant_sim.tracks import TRACKS  # noqa: PLC0415
         if args.track not in TRACKS:
             print(f"error: unknown track {args.track!r}: give --track one of {', '.join(TRACKS)} "

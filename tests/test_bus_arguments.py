@@ -162,3 +162,11 @@ def test_virtual_bus_keyword_arguments_reach_the_bus_in_process():
         assert bus.recv(timeout=0.2) is None
     finally:
         bus.shutdown()
+
+
+def test_the_in_process_virtual_hil_says_it_ignores_adapter_arguments(tmp_path, capsys):
+    from hil.__main__ import main
+    assert main(["run", "-i", "virtual", "-b", "250000", "--bus-kwargs", "serial=1", "--controller", "passive",
+                 "--track", "bump-sym", "--duration", "0.2", "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: --bitrate, --bus-kwargs: the in-process virtual run" in err
