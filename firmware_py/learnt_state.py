@@ -149,6 +149,7 @@ class LearntStateKeeper:
         self.write_failures = 0
         self.last_error: str | None = None
         self._last_write_s = -math.inf
+        self._polled = False               # a cycle ran since the start (else nothing new to write)
         self._pending: LearntState | None = None
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -159,6 +160,7 @@ class LearntStateKeeper:
         """Starts ``law`` from the stored state when the file is usable; one warning when a file
         is there but ignored."""
         self._last_write_s = -math.inf     # a new process: its first learnt state is written at once
+        self._polled = False
         state, why = self.store.load()
         self.restore_note = why
         if state is None:
@@ -181,6 +183,7 @@ class LearntStateKeeper:
 
     def poll(self, now_s: float, law) -> None:
         """After a cycle: hands the learnt state over when a write is due (never blocks)."""
+        self._polled = True
         if now_s - self._last_write_s < self.interval_s:
             return
         state = _learnt(law)
@@ -190,8 +193,9 @@ class LearntStateKeeper:
         self._submit(state)
 
     def close(self, law, timeout_s: float = 1.0) -> None:
-        """The final write (every way out of the run); waits at most ``timeout_s`` for the disk."""
-        state = _learnt(law)
+        """The final write (every way out of the run, once a cycle ran); waits at most
+        ``timeout_s`` for the disk."""
+        state = _learnt(law) if self._polled else None
         if state is not None:
             self._submit(state)
         if self._thread is not None:

@@ -369,11 +369,12 @@ class Runner:
     writer; default ``canlog.open_can_log``. Tests pass their own through both.
     """
 
-    def __init__(self, args, config, *, bus_factory=open_bus, log_factory=canlog.open_can_log):
+    def __init__(self, args, config, *, bus_factory=open_bus, log_factory=canlog.open_can_log,
+                 stop: StopRequest | None = None):
         self.args = args
         self.config = config
         self.bus_factory = bus_factory
-        self.stop = StopRequest()
+        self.stop = stop if stop is not None else StopRequest()
         self.sent_ok = {}
         self.send_failures = 0
         self._send_failing = False
@@ -595,31 +596,37 @@ class Runner:
         t_start_wall = time.time()
         try:
             try:
-                session.open()
-                if args.scenario == "demo":
-                    scenario_bus = self.bus_factory(spec)
-                    scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
-                                            period_s=config.runtime.period_s)
-                self._report_startup()
-                self.notifier = sdnotify.SdNotifier()
-                self.watchdog = sdnotify.LoopWatchdog(self.notifier, config.runtime.period_s)
-                session.start_receiving()
-                if getattr(args, "status_file", None):
-                    self.status_file = sdnotify.StatusFile(args.status_file, self.health)
-                    self.status_file.start()
-                if scenario is not None:
-                    scenario.start()
-                self.notifier.ready(status=f"running on {spec.describe()}"
-                                    + (" (shadow)" if args.listen_only else ""))
-                t_start_wall = time.time()
-                if args.trigger == "clock":
-                    self._run_clock(receiver, t_start_wall)
-                elif args.trigger == "sensor":
-                    self._run_sensor(receiver)
-                elif args.trigger == "lockstep":
-                    self._run_lockstep(receiver)
+                if self.stop.requested:
+                    # Stopped during start-up, before the bus was opened: nothing was ever sent,
+                    # so there is nothing to make safe (the drivers are de-energised).
+                    log.info("stop requested during start-up (%s): the bus is not opened", self.stop_reason,
+                             extra={"fields": {"event": "stopped_before_start", "reason": self.stop_reason}})
                 else:
-                    self._run_frame(receiver, t_start_wall)
+                    session.open()
+                    if args.scenario == "demo":
+                        scenario_bus = self.bus_factory(spec)
+                        scenario = DemoScenario(scenario_bus, mode or self.core.default_mode,
+                                                period_s=config.runtime.period_s)
+                    self._report_startup()
+                    self.notifier = sdnotify.SdNotifier()
+                    self.watchdog = sdnotify.LoopWatchdog(self.notifier, config.runtime.period_s)
+                    session.start_receiving()
+                    if getattr(args, "status_file", None):
+                        self.status_file = sdnotify.StatusFile(args.status_file, self.health)
+                        self.status_file.start()
+                    if scenario is not None:
+                        scenario.start()
+                    self.notifier.ready(status=f"running on {spec.describe()}"
+                                        + (" (shadow)" if args.listen_only else ""))
+                    t_start_wall = time.time()
+                    if args.trigger == "clock":
+                        self._run_clock(receiver, t_start_wall)
+                    elif args.trigger == "sensor":
+                        self._run_sensor(receiver)
+                    elif args.trigger == "lockstep":
+                        self._run_lockstep(receiver)
+                    else:
+                        self._run_frame(receiver, t_start_wall)
             except BusOpenError:
                 raise
             except KeyboardInterrupt:
@@ -871,15 +878,23 @@ class Runner:
         q = receiver.queue
         stop = self.stop
         poll_s = min(self.config.runtime.period_s, trigger.set_timeout_s / 4)
+        duration = self.args.duration
+        # --duration counts simulation time (the plant's sensor sets), and a bus silent for as long
+        # in wall time ends the run as well: a plant that has stopped never advances the clock.
+        last_frame = time.monotonic()
         while not stop.requested:
             try:
                 stamp, msg = q.get(timeout=poll_s)
             except queue.Empty:
                 results = trigger.poll()
+                if duration is not None and time.monotonic() - last_frame >= duration:
+                    stop.request(f"duration (bus silent for {duration:g} s)")
             else:
+                if msg is not STOP and stamp is not None:
+                    last_frame = time.monotonic()
                 results = self.handle_received(stamp, msg)
             self.complete_cycles(results)
-            if self.args.duration is not None and trigger.now_s >= self.args.duration - 1e-9:
+            if duration is not None and trigger.now_s >= duration - 1e-9:
                 break
 
     def summary(self, duration: float, drops, scenario) -> str:
@@ -953,11 +968,15 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return EXIT_USAGE
+    # The stop handlers first: a SIGTERM during start-up (configuration, maps, logging) is then a
+    # clean stop before the bus opens, or a fail-safe one once it is open, never a kill by signal.
+    stop = StopRequest()
+    stop.install()
     overrides = (None if args.log_rotate_bytes is None
                  else {"logging": {"rotate_max_bytes": args.log_rotate_bytes}})
     config = load_config(args.config, overrides)
     pump = setup_logging(-1 if args.quiet else args.verbose)
-    runner = Runner(args, config)
+    runner = Runner(args, config, stop=stop)
     try:
         return runner.run()
     except BusOpenError as exc:

@@ -284,13 +284,52 @@ def test_a_real_signal_stops_a_real_process_on_a_silent_bus(group, trigger, sign
     assert f"fail-safe command sent ({name})" in err
 
 
-@pytest.mark.parametrize("trigger", ["clock", "sensor", "frame"])
+@pytest.mark.parametrize("trigger", ["clock", "sensor", "frame", "lockstep"])
 def test_duration_ends_a_real_process_on_a_silent_bus(group, trigger):
+    # lockstep: 60 sensor sets are 0.6 s of simulation time, short of the 3 s; the silence of 3 s
+    # of wall time ends it instead (a plant that has stopped never advances its clock)
     process, out, err, heard, _ = run_and_stop(group, trigger, signum=None,
                                                extra=("--duration", "3"))
     assert process.returncode == 0, err
-    assert "(ended by duration)" in out
+    assert ("(ended by duration (bus silent for 3 s))" if trigger == "lockstep" else "(ended by duration)") in out
     assert _is_fail_safe(_decoded([m for _, m in heard]))
+
+
+def test_lockstep_duration_counts_simulation_time_while_the_plant_sends(group):
+    # 60 sensor sets of 10 ms: the run ends on the 0.3 s of simulation time, not on the bus silence
+    process, out, err, heard, _ = run_and_stop(group, "lockstep", signum=None, extra=("--duration", "0.3"))
+    assert process.returncode == 0, err
+    assert "(ended by duration)" in out
+
+
+def test_a_stop_during_start_up_is_a_clean_exit_before_the_bus_opens(monkeypatch, restore_signals, capsys):
+    # a real SIGTERM while the configuration loads: main() installed the handlers first
+    channel = f"life-{uuid.uuid4().hex[:8]}"
+    plain = runner.load_config
+
+    def load_config_interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return plain(*args, **kwargs)
+    monkeypatch.setattr(runner, "load_config", load_config_interrupted)
+    with can.Bus(interface="virtual", channel=channel) as observer:
+        code = runner.main(["--interface", "virtual", "--channel", channel, "--scenario", "demo", "-q"])
+        assert observer.recv(timeout=0.2) is None      # nothing was ever sent
+    assert code == runner.EXIT_OK
+    assert "(ended by SIGTERM)" in capsys.readouterr().out
+
+
+def test_a_stop_while_the_bus_opens_ends_fail_safe_before_the_first_cycle(restore_signals, tmp_path):
+    stop = runner.StopRequest()
+    stop.install()
+
+    def factory(spec):
+        bus = runner.open_bus(spec)
+        os.kill(os.getpid(), signal.SIGTERM)        # a real signal, in the middle of the start-up
+        return bus
+    r, code, heard, records = _demo_run(tmp_path, duration=5.0, bus_factory=factory, stop=stop)
+    assert code == runner.EXIT_OK and r.stop_reason == "SIGTERM"
+    assert r.core.stats.cycles == 0
+    assert r.fail_safe_sends == 1 and _is_fail_safe(_decoded(heard))
 
 
 # ------------------------------------------------------------------------------------------------
