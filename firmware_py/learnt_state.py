@@ -9,7 +9,8 @@ memory, so that a restart does not start from the factory value. Here that is on
 
 ``LearntStateFile.save`` writes it atomically: a temporary file in the same directory, fsync,
 ``os.replace`` over the old one, fsync of the directory. A process killed at any instant leaves
-either the previous complete file or the new complete one, never a partial one.
+either the previous complete file or the new complete one, never a partial one (at most a
+temporary file beside it, which the next start removes).
 
 ``LearntStateFile.load`` takes nothing on trust: a missing file is a first start; a file that is
 not the format and version above, is older than ``state_max_age_s``, was written by a clock ahead
@@ -98,6 +99,23 @@ class LearntStateFile:
             return None, f"heave_accel_offset_averaged_s = {averaged!r} must be > 0"
         return LearntState(float(offset), float(averaged)), ""
 
+    def remove_leftovers(self) -> int:
+        """Removes the temporary files of writes that a kill interrupted (another process id's);
+        returns how many. Never raises."""
+        removed = 0
+        own = f".{self.path.name}.{os.getpid()}.tmp"
+        try:
+            leftovers = [p for p in self.path.parent.glob(f".{self.path.name}.*.tmp") if p.name != own]
+        except OSError:
+            return 0
+        for leftover in leftovers:
+            try:
+                leftover.unlink()
+                removed += 1
+            except OSError:
+                pass
+        return removed
+
     def save(self, state: LearntState) -> None:
         """Atomic replace (module docstring); raises OSError."""
         data = {"format": FORMAT, "version": VERSION, "written_unix_s": self.clock(),
@@ -161,6 +179,7 @@ class LearntStateKeeper:
         is there but ignored."""
         self._last_write_s = -math.inf     # a new process: its first learnt state is written at once
         self._polled = False
+        self.store.remove_leftovers()
         state, why = self.store.load()
         self.restore_note = why
         if state is None:

@@ -268,6 +268,10 @@ def test_a_controller_killed_by_sigkill_leaves_its_last_periodic_write(tmp_path)
     state, why = store.load()
     assert state is not None, why
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] in ([], [f".state.json.{process.pid}.tmp"])
+    # the next start removes what an interrupted write may have left
+    (tmp_path / ".state.json.999999.tmp").write_text('{"format": "susp-contr')
+    LearntStateKeeper(store, 10.0, background=False).restore(make_body())
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_a_controller_stopped_by_sigterm_is_fail_safe_and_writes_its_state_at_exit(tmp_path):
