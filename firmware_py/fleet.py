@@ -13,8 +13,8 @@ killed) leaves nothing that looks finished; Dask reschedules it on another worke
 as it finishes, keyed by the input's path, size and modification time. A rerun skips the logs
 whose key it finds with status ``ok`` and whose output is still there; a changed or failed log is
 replayed again. The summaries are deterministic (no wall-clock values): the same inputs give the
-same bytes whatever the executor, the worker count or the completion order. Wall time per log is
-in the manifest only.
+same bytes whatever the executor, the worker count or the completion order. Wall and CPU time per
+log are in the manifest only.
 
 Exit status: 0 every log replayed (and, with --compare, identical within tolerance), 1 --compare
 found differences (or a reference output is missing), 2 usage (no input matched, a bad
@@ -301,6 +301,7 @@ def replay_task(task: ReplayTask) -> dict:
     partial = output.with_name(f".{output.stem}.{os.getpid()}{PARTIAL}{output.suffix}")
     local = task.input
     started = time.perf_counter()
+    cpu_started = time.process_time()
     try:
         if _is_url(task.input):
             local = _local_copy(task.input, "".join(Path(task.input.split("://", 1)[1]).suffixes))
@@ -315,11 +316,13 @@ def replay_task(task: ReplayTask) -> dict:
         record = fleet_summary(info, output.name, command_stats(output), comparison)
         _atomic_write_text(output.with_name(output.name + SUMMARY_SUFFIX),
                            json.dumps(record, sort_keys=True) + "\n")
-        return {"status": "ok", "summary": record, "wall_time_s": time.perf_counter() - started}
+        return {"status": "ok", "summary": record, "wall_time_s": time.perf_counter() - started,
+                "cpu_time_s": time.process_time() - cpu_started}
     except Exception as exc:  # noqa: BLE001 - one log's failure is reported, the others go on
         partial.unlink(missing_ok=True)
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
-                "wall_time_s": time.perf_counter() - started}
+                "wall_time_s": time.perf_counter() - started,
+                "cpu_time_s": time.process_time() - cpu_started}
     finally:
         if local != task.input:
             os.unlink(local)
@@ -444,7 +447,9 @@ class BatchResult:
 def plan(inputs: list[str], out_dir: Path, *, reference_dir: Path | None, config_path: str | None,
          mode: str | None, output_format: str = ".log",
          time_tolerance_s: float = 1e-6) -> tuple[list[dict], list[ReplayTask]]:
-    items = expand_inputs(inputs)
+    # a rerun with DIR inside an input directory must not take its own outputs for logs
+    items = [i for i in expand_inputs(inputs)
+             if _is_url(i) or not Path(os.path.realpath(i)).is_relative_to(out_dir)]
     if not items:
         raise BatchUsageError(f"{' '.join(inputs)}: no log found: give logs, directories of logs, "
                               "globs or a list file (.txt) of logs")
@@ -456,7 +461,8 @@ def plan(inputs: list[str], out_dir: Path, *, reference_dir: Path | None, config
             keys.append(input_key(item))
         except OSError as exc:
             raise BatchUsageError(f"{item}: {exc.strerror or exc}: check that the log is readable") from None
-        reference = str(reference_dir / REPLAYS / name) if reference_dir is not None else None
+        reference = (str(reference_dir.resolve() / REPLAYS / name) if reference_dir is not None
+                     else None)
         tasks.append(ReplayTask(item, str(out_dir / REPLAYS / name), reference, config_path, mode,
                                 time_tolerance_s))
     return keys, tasks
@@ -485,10 +491,11 @@ def run_batch(inputs: list[str], out_dir: Path, *, reference_dir: Path | None = 
     started = time.perf_counter()
     out_dir = out_dir.resolve()   # workers elsewhere (Dask) see the same paths on a shared disk
     out_dir.mkdir(parents=True, exist_ok=True)
-    keys, tasks = plan(inputs, out_dir, reference_dir=reference_dir, config_path=config_path,
-                       mode=mode, output_format=output_format, time_tolerance_s=time_tolerance_s)
     if config_path is not None:
         _load_config(config_path)   # a bad configuration is one error here, not one per log
+        config_path = str(Path(config_path).resolve())
+    keys, tasks = plan(inputs, out_dir, reference_dir=reference_dir, config_path=config_path,
+                       mode=mode, output_format=output_format, time_tolerance_s=time_tolerance_s)
     done = read_manifest(out_dir)
     records: list[dict | None] = [None] * len(tasks)
     todo = []

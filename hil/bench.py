@@ -1207,7 +1207,8 @@ def _fleet_main(config, args) -> int:
         print("\n".join(
             [f"fleet: {fleet['logs']} logs of {fleet['log_minutes']:g} min"]
             + [f"  {name:<16} {r['logs_per_s']:7.2f} logs/s  {r['log_hours_per_wall_hour']:7.0f} h/h  "
-               f"noop {r['noop_task_round_trip_us']:8.0f} us  startup {r['startup_s']:.1f} s"
+               f"noop {r['noop_task_round_trip_us']:8.0f} us  startup {r['startup_s']:.1f} s  "
+               f"cores {r['cores_obtained']:.2f}"
                for name, r in runs.items()]
             + [f"  scaling 2/1: {fleet['scaling_2_over_1']}",
                f"  overhead per log [ms]: {fleet['overhead_per_log_ms']}"]))

@@ -10,7 +10,9 @@ the batch's, not the start of Python processes or of a cluster (reported apart, 
   (process pool, and Dask LocalCluster when the [fleet] extra is installed);
 - scaling: throughput at 2 workers over 1 worker (target >= 1.7 on a 2-core machine);
 - overhead per log: the batch's wall time on one worker minus the same batch in this process,
-  per log; and the round trip of an empty task (``noop``), which is the scheduler alone.
+  per log; and the round trip of an empty task (``noop``), which is the scheduler alone;
+- cores obtained: the CPU seconds the tasks used over the batch's wall seconds. On a shared
+  machine two workers get less than two cores, and the scaling cannot exceed what they got.
 """
 from __future__ import annotations
 
@@ -47,7 +49,8 @@ def _noop_round_trip_us(executor) -> float:
     return (time.perf_counter() - started) / NOOP_TASKS * 1e6
 
 
-def _timed_batch(inputs: Path, out_dir: Path, executor) -> float:
+def _timed_batch(inputs: Path, out_dir: Path, executor) -> tuple[float, float]:
+    """(wall seconds, CPU seconds the tasks used)"""
     from firmware_py.fleet import run_batch  # noqa: PLC0415
 
     started = time.perf_counter()
@@ -55,7 +58,7 @@ def _timed_batch(inputs: Path, out_dir: Path, executor) -> float:
     wall = time.perf_counter() - started
     if result.failed:
         raise RuntimeError(f"fleet bench: a log failed: {result.failed[0]['error']}")
-    return wall
+    return wall, sum(r["cpu_time_s"] for r in result.records)
 
 
 def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAULT_LOG_MINUTES,
@@ -68,6 +71,7 @@ def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAUL
         have_dask = True
     except ImportError:
         have_dask = False
+    load_before = list(os.getloadavg())
     traffic = record_sensor_traffic(config, log_minutes * 60.0, seed)
     log_hours = traffic.duration_s / 3600.0
     runs: dict[str, dict] = {}
@@ -94,13 +98,14 @@ def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAUL
                 _warm(executor, warm_log, tmp / "warm", max(1, workers))
                 startup = time.perf_counter() - started
                 noop = _noop_round_trip_us(executor)
-                wall = _timed_batch(inputs, tmp / label, executor)
+                wall, cpu = _timed_batch(inputs, tmp / label, executor)
             finally:
                 executor.shutdown()
             shutil.rmtree(tmp / label, ignore_errors=True)
             runs[label] = {"workers": max(1, workers), "wall_s": wall, "logs_per_s": logs / wall,
                            "log_hours_per_wall_hour": logs * log_hours / (wall / 3600.0),
-                           "startup_s": startup, "noop_task_round_trip_us": noop}
+                           "startup_s": startup, "noop_task_round_trip_us": noop,
+                           "task_cpu_s": cpu, "cores_obtained": cpu / wall}
     base = runs["in_process"]["wall_s"]
 
     def scaling(kind: str) -> float | None:
@@ -120,6 +125,7 @@ def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAUL
                    "pass": bool(pool_scaling is not None and pool_scaling >= SCALING_TARGET)},
         "dask": have_dask,
         "cores_logical": os.cpu_count(),
-        "note": "one measurement on a machine shared with other work: the scaling is a lower bound "
-                "of what two free cores give",
+        "load_average_before": load_before,
+        "note": "one measurement on a machine shared with other work: the scaling is bounded by "
+                "runs[...].cores_obtained, a lower bound of what two free cores give",
     }

@@ -149,6 +149,38 @@ def test_a_worker_killed_mid_run_loses_no_log(tmp_path, sequential, logs):
     assert not [p for p in (out / "replays").iterdir() if p.name.startswith(".")]
 
 
+def test_a_dask_scheduler_and_workers_started_by_hand_replay_the_batch(tmp_path, logs, sequential):
+    """The several-machines setup of the README, on one machine: `dask scheduler`, `dask worker
+    tcp://...`, then `--scheduler tcp://...`."""
+    pytest.importorskip("distributed")
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    scheduler_file = tmp_path / "scheduler.json"
+    started = []
+    try:
+        started.append(subprocess.Popen(dask + ["--port", "0", "--no-dashboard", "--scheduler-file",
+                                                str(scheduler_file)], env=_env(),
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        deadline = time.monotonic() + 30
+        while not scheduler_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(scheduler_file.read_text())["address"]
+        assert address.startswith("tcp://")
+        started.append(subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+             "--nworkers", "2", "--no-dashboard"], env=_env(), stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL))
+        proc = _cli(logs[0].parent, "--out", tmp_path / "out", "--scheduler", address, "--quiet",
+                    timeout=120)
+    finally:
+        for p in reversed(started):
+            p.terminate()
+            p.wait(timeout=30)
+    assert proc.returncode == fleet.EXIT_OK, proc.stderr
+    replays = {k: v for k, v in outputs_of(tmp_path / "out").items()
+               if not k.endswith(fleet.SUMMARY_SUFFIX)}
+    assert replays == sequential
+
+
 def test_a_resumed_run_skips_what_was_done(tmp_path, logs):
     inputs = tmp_path / "logs"
     inputs.mkdir()
@@ -227,19 +259,22 @@ def test_a_list_file_and_a_glob_name_the_same_logs(tmp_path, logs):
     (["{missing}"], "no such file, directory or matching glob"),
     (["{log}", "--scheduler", "localhost:8786"], "tcp://HOST:8786"),
     (["{log}", "--compare", "{missing}"], "no such directory"),
-    (["s3://bucket/fleet/a.log"], None),
 ])
 def test_usage_errors_are_one_line_and_exit_2(tmp_path, logs, args, needle):
-    import importlib.util
-
-    if needle is None:
-        if importlib.util.find_spec("fsspec") is not None:
-            pytest.skip("fsspec is installed")
-        needle = "pip install fsspec"
     args = [a.format(missing=tmp_path / "nope", log=logs[0]) for a in args]
     proc = _cli(*args, "--out", tmp_path / "out")
     assert proc.returncode == fleet.EXIT_USAGE
     assert proc.stderr.count("\n") == 1 and needle in proc.stderr, proc.stderr
+
+
+def test_a_url_without_fsspec_is_one_line_naming_the_package(tmp_path):
+    code = ("import sys; sys.modules['fsspec'] = None; from firmware_py.__main__ import main; "
+            "sys.exit(main(['replay-batch', 's3://bucket/fleet/a.log', '--out', "
+            f"{str(tmp_path / 'o')!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(),
+                          timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "pip install fsspec" in proc.stderr, proc.stderr
 
 
 def test_a_url_input_is_read_through_fsspec(tmp_path, logs, sequential):
