@@ -953,6 +953,12 @@ class Runner:
         lateness_max_s = (self.sensor_lateness_max_s if isinstance(self.trigger, SensorTrigger)
                           else getattr(self.trigger, 'lateness_max_s', 0.0))
         lines.append(f"timing:     worst start lateness {lateness_max_s * 1e3:.2f} ms")
+        if self.learnt_state is not None:
+            kept = self.learnt_state.status()
+            start = ("started from it" if kept["restored"] else
+                     f"started without it ({kept['restore_note']})")
+            lines.append(f"learnt:     {kept['path']}: {start}; {kept['writes']} write(s), "
+                         f"{kept['write_failures']} failed")
         if hasattr(self.trigger, "describe"):
             lines.append(f"trigger:    {self.trigger.describe()}")
         if drops is not None:

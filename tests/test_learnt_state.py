@@ -289,6 +289,7 @@ def test_a_controller_stopped_by_sigterm_is_fail_safe_and_writes_its_state_at_ex
             process.communicate()
     assert process.returncode == 0, err
     assert "(ended by SIGTERM)" in out
+    assert f"learnt:     {path}: started from it;" in out
     data = json.loads(path.read_text())
     assert data["written_unix_s"] >= stopped_at     # the exit's own write
     state, why = LearntStateFile.from_config(CONFIG, path).load()
@@ -302,6 +303,7 @@ def test_a_damaged_state_file_never_stops_the_controller(tmp_path):
     out, err = process.communicate(timeout=30)
     assert process.returncode == 0, err
     assert err.count("learnt state") == 1 and "ignored" in err
+    assert "started without it (not valid JSON" in out
 
 
 # ------------------------------------------------------------------------------------------------
