@@ -325,3 +325,16 @@ def test_a_join_on_a_smooth_road_from_the_learnt_state_follows_the_ideal_as_the_
     # without the file the same join is measurably worse: the test can tell them apart
     assert cold["decision_correlation"] < uninterrupted["decision_correlation"] - margin
     assert cold["heave_error_rms"] > 1.5 * uninterrupted["heave_error_rms"]
+
+
+def test_a_killed_controller_leaves_its_last_periodic_write_to_the_restarted_one(tmp_path):
+    from hil import join  # noqa: PLC0415
+    # no file before the drive: the first controller writes once learnt (10 s of samples), so a
+    # kill at 10.6 s leaves that write and a kill at 9 s leaves nothing
+    late, early = tmp_path / "late.json", tmp_path / "early.json"
+    restarted = join.drive(CONFIG, track="iso-smooth", speed_kmh=15.0, duration_s=11.2, restarts=[(10.6, 11.0)],
+                           learnt_state_path=late)
+    assert restarted.restored_offset == pytest.approx(0.05, abs=0.015)
+    cold = join.drive(CONFIG, track="iso-smooth", speed_kmh=15.0, duration_s=9.6, restarts=[(9.0, 9.4)],
+                      learnt_state_path=early)
+    assert cold.restored_offset is None
