@@ -17,7 +17,9 @@ means little). Sections of the JSON object:
   ``ClockTrigger`` above), ``sensor`` (``SensorTrigger`` as ``run --trigger sensor`` runs it:
   the receive wait bounded by its deadline; lateness is the start after the decision, i.e. after
   the completing frame's reception or the fallback deadline; ``fallback_lateness_ms`` the
-  fallback cycles' alone; ``fallbacks`` their count, lock and tracking figures beside),
+  fallback cycles' alone; ``past_fallback_deadline_ms`` every cycle's start minus its slot's
+  fallback deadline, negative when the set came first (the target: p99 at most 0.5 ms);
+  ``fallbacks`` their count, lock and tracking figures beside),
   ``baseline_ratekeeper`` (the fair baseline a user would write, openpilot's Ratekeeper style:
   the work, then sleep to the next deadline, ``next += period``, no skip) and
   ``baseline_naive`` (``time.sleep(period)`` after each cycle, its lateness measured against the
@@ -25,6 +27,12 @@ means little). Sections of the JSON object:
   least-squares line of the starts over the index| (against the loop's own achieved rate, so a
   loop locked to the drifting sensors is not charged their drift), p50/p99/max; ``fallbacks`` is
   null for the loops that have none.
+- ``sensor_outage``: the sensor loop again over ``OUTAGE_RUN_CYCLES`` periods of the same source,
+  silent for ``OUTAGE_CYCLES`` periods (100 ms) after ``OUTAGE_AT_CYCLE``; ``lock`` says whether
+  the trigger was locked before, when it lost the lock after the outage began and when it
+  regained it after the first frame that followed (``regained_after_outage_ended_s``, the
+  target: within 1 s; null: not regained in the run). Wall clock here; the trigger's decisions
+  around an outage are tested with simulated clocks (tests/test_sensor_trigger.py).
 - ``cycle_compute_us``: one full cycle (every ``on_frame`` of the period's frames, then
   ``cycle()``) timed offline on the same recorded frames, with the configured GC mode. The
   per-stage breakdown (``STAGES``) comes from a second, instrumented core: the functions the
@@ -99,12 +107,19 @@ LOG_CHANNEL = "vcan0"
 # uniformly within +- this (issue figures for a production sensor cluster).
 SOURCE_DRIFT_PPM = 100.0
 SOURCE_JITTER_S = 0.5e-3
+# The outage run of the sensor trigger: locked well before it (8 sets lock), 100 ms of silence,
+# then 2 s to regain the lock (the target is 1 s).
+OUTAGE_AT_CYCLE = 100
+OUTAGE_CYCLES = 10
+OUTAGE_RUN_CYCLES = 320
 
 TARGETS = {
     "lateness_p99_ms": 0.5,
     "sensor_latency_p50_us": 300.0,
     "sensor_latency_p99_us": 1000.0,
     "sensor_fallback_lateness_p99_ms": 0.5,
+    "sensor_past_fallback_deadline_p99_ms": 0.5,
+    "sensor_relock_after_outage_s": 1.0,
     "abs_drift_ppm": 50.0,
     "cycle_compute_p99_us": 500.0,
     "plant_realtime_factor": 50.0,
@@ -313,9 +328,15 @@ class _Feeder(threading.Thread):
     frame's jitter uniform in +-``jitter_s`` (seeded; frames of a set go out in due order)."""
 
     def __init__(self, bus, per_cycle, period_s: float, t0: float, cycles: int, clock, *,
-                 drift_ppm: float = 0.0, jitter_s: float = 0.0, seed: int = 1):
+                 drift_ppm: float = 0.0, jitter_s: float = 0.0, seed: int = 1,
+                 outage: tuple[int, int] | None = None):
         super().__init__(name="bench-feeder", daemon=True)
         self.bus, self.per_cycle, self.t0 = bus, per_cycle, t0
+        # (first, end) sensor periods in which nothing is sent; outage_began_at / outage_ended_at:
+        # our clock at the first frame not sent and at the first frame sent after it
+        self.outage = outage
+        self.outage_began_at: float | None = None
+        self.outage_ended_at: float | None = None
         self.period_s = period_s * (1.0 + drift_ppm * 1e-6)
         self.cycles = min(cycles, len(per_cycle))
         rng = np.random.default_rng(seed)
@@ -348,6 +369,12 @@ class _Feeder(threading.Thread):
                         now = clock()
                     if self.stop_event.is_set():
                         return
+                    if self.outage is not None and self.outage[0] <= k < self.outage[1]:
+                        if self.outage_began_at is None:
+                            self.outage_began_at = now
+                        continue
+                    if self.outage_began_at is not None and self.outage_ended_at is None:
+                        self.outage_ended_at = now
                     self.late_max_s = max(self.late_max_s, now - due)
                     self.sent_at[(frame_id, data)] = now
                     bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
@@ -597,9 +624,12 @@ def bench_ratekeeper_loop(config, traffic: SensorTraffic, cycles: int, mode=None
     return _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, starts)
 
 
-def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) -> dict:
+def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None,
+                      outage: tuple[int, int] | None = None) -> dict:
     """The runtime's SensorTrigger as ``firmware_py run --trigger sensor`` runs it: the receive
-    wait bounded by the trigger's deadline, a cycle on the complete set or at the fallback."""
+    wait bounded by the trigger's deadline, a cycle on the complete set or at the fallback.
+    ``outage``: (first, end) sensor periods in which the source sends nothing (``lock``
+    reports when the lock was lost and regained around it)."""
     from firmware_py.runtime import ControllerCore  # noqa: PLC0415
     from firmware_py.sensor_trigger import SensorTrigger  # noqa: PLC0415
 
@@ -611,12 +641,14 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
     starts: list[float] = []
     lateness: list[float] = []
     fallback_lateness: list[float] = []
+    past_deadline: list[float] = []
     rx_last: list = []
     tx_done: list[float] = []
+    lock_changes: list[tuple[float, bool]] = []
     overruns = 0
     state = {"last_rx": None, "t_cycle": -math.inf}
 
-    def run_cycle(start) -> None:
+    def run_cycle(start, deadline: float) -> None:
         nonlocal overruns
         now = clock()
         late = max(0.0, now - start.t_s)
@@ -624,6 +656,8 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
         overruns += max(start.skipped, 1) if overrun else 0
         starts.append(now)
         lateness.append(late)
+        # against the slot's fallback deadline (a set completed just before it may start after it)
+        past_deadline.append(now - deadline)
         if start.fallback:
             fallback_lateness.append(late)
         # never backwards, whatever the schedule tracker re-seeded (as the runner does)
@@ -634,9 +668,11 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
         tx_done.append(_send_frames(ctrl_bus, frames, clock))
 
     t0 = clock() + START_LEAD_S
-    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles + 10, clock, **_SOURCE)
+    feeder = _Feeder(feed_bus, traffic.by_cycle(), period, t0, cycles + 10, clock, **_SOURCE,
+                     outage=outage)
     sensor_ids = _sensor_ids()
     gc_control = bool(config.runtime.gc_freeze)
+    locked = trigger.locked
     try:
         with _gc_mode(gc_control):
             trigger.start(t0)
@@ -645,18 +681,23 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
                 msg = ctrl_bus.recv(timeout=max(trigger.deadline - clock(), 0.0))
                 if msg is None:
                     start = trigger.poll(clock())
+                    deadline = start.t_s if start is not None else None
                 else:
                     stamp = clock()
                     due = trigger.poll(stamp)
                     if due is not None:
-                        run_cycle(due)
+                        run_cycle(due, due.t_s)
                     core.on_frame(msg.arbitration_id, bytes(msg.data), stamp, msg.is_extended_id,
                                   msg.is_error_frame, msg.is_remote_frame)
                     if msg.arbitration_id in sensor_ids:
                         state["last_rx"] = feeder.on_bus_at(msg, stamp)
+                    deadline = trigger.deadline     # the open slot's, before the frame closes it
                     start = trigger.on_frame(msg.arbitration_id, stamp)
                 if start is not None and len(starts) < cycles:
-                    run_cycle(start)
+                    run_cycle(start, deadline)
+                if trigger.locked != locked:
+                    locked = trigger.locked
+                    lock_changes.append((clock(), locked))
                 if gc_control and trigger.deadline - clock() > period / 2:
                     gc.collect(0)
     finally:
@@ -665,12 +706,39 @@ def bench_sensor_loop(config, traffic: SensorTraffic, cycles: int, mode=None) ->
     out = _loop_figures(lateness, starts, period, overruns, rx_last, tx_done, starts,
                         fallbacks=trigger.fallbacks)
     out["fallback_lateness_ms"] = _percentiles(fallback_lateness, 1e3)
+    out["past_fallback_deadline_ms"] = _percentiles(past_deadline, 1e3)
     out["locked_at_end"] = trigger.locked
     out["locks_lost"] = trigger.locks_lost
     out["phase_error_max_locked_us"] = trigger.phase_error_max_s * 1e6
     out["tracked_period_ppm"] = (trigger.period_s / period - 1.0) * 1e6
     out["late_frames"] = trigger.late_frames
     out["feeder_late_max_ms"] = feeder.late_max_s * 1e3
+    if outage is not None:
+        out["lock"] = _outage_lock(lock_changes, feeder, outage, period)
+    return out
+
+
+def _outage_lock(lock_changes, feeder, outage: tuple[int, int], period_s: float) -> dict:
+    """When the lock was lost after the outage began and regained after it ended (our clock,
+    relative to the outage's ends as the feeder saw them); None: it did not happen."""
+    began, ended = feeder.outage_began_at, feeder.outage_ended_at
+    lost = next((t for t, locked in lock_changes if not locked and began is not None and t >= began), None)
+    regained = next((t for t, locked in lock_changes if locked and ended is not None and t >= ended), None)
+    locked_before = any(locked for t, locked in lock_changes if began is None or t < began)
+    if locked_before and lost is None and ended is not None:
+        regained = ended      # never lost: nothing to regain
+    return {"outage_ms": (outage[1] - outage[0]) * period_s * 1e3,
+            "locked_before": locked_before,
+            "lost_after_outage_began_ms": None if lost is None else (lost - began) * 1e3,
+            "regained_after_outage_ended_s": None if regained is None else regained - ended}
+
+
+def bench_sensor_outage(config, traffic: SensorTraffic, mode=None) -> dict:
+    """The sensor loop over OUTAGE_RUN_CYCLES with the source silent for OUTAGE_CYCLES periods
+    after OUTAGE_AT_CYCLE (the target: lock regained within 1 s)."""
+    out = bench_sensor_loop(config, traffic, OUTAGE_RUN_CYCLES, mode,
+                            outage=(OUTAGE_AT_CYCLE, OUTAGE_AT_CYCLE + OUTAGE_CYCLES))
+    out.pop("latency_us")
     return out
 
 
@@ -974,6 +1042,8 @@ def evaluate_targets(result: dict) -> dict:
     sensor_latency = result["latency_us"]["sensor"]
     s50, s99 = sensor_latency["p50"], sensor_latency["p99"]
     fb99 = result["loop"]["sensor"]["fallback_lateness_ms"]["p99"]
+    past99 = result["loop"]["sensor"]["past_fallback_deadline_ms"]["p99"]
+    relock = result["sensor_outage"]["lock"]["regained_after_outage_ended_s"]
     cyc = result["cycle_compute_us"]["p99"]
     rf = result["plant_realtime_factor"]
     ratio, x_rt = replay_["ratio_to_baseline"], replay_["x_realtime"]
@@ -987,6 +1057,13 @@ def evaluate_targets(result: dict) -> dict:
         "sensor_fallback_lateness_p99_ms": _target(
             0.0 if fb99 is None else fb99, f"<= {TARGETS['sensor_fallback_lateness_p99_ms']}",
             fb99 is None or fb99 <= TARGETS["sensor_fallback_lateness_p99_ms"]),
+        "sensor_past_fallback_deadline_p99_ms": _target(
+            past99, f"<= {TARGETS['sensor_past_fallback_deadline_p99_ms']}",
+            past99 is not None and past99 <= TARGETS["sensor_past_fallback_deadline_p99_ms"]),
+        # never regained: no value, a failed target
+        "sensor_relock_after_outage_s": _target(
+            relock, f"<= {TARGETS['sensor_relock_after_outage_s']}",
+            relock is not None and relock <= TARGETS["sensor_relock_after_outage_s"]),
         "abs_drift_ppm": _target(abs(drift), f"<= {TARGETS['abs_drift_ppm']}", abs(drift) <= TARGETS["abs_drift_ppm"]),
         "cycle_compute_p99_us": _target(cyc, f"<= {TARGETS['cycle_compute_p99_us']}",
                                         cyc <= TARGETS["cycle_compute_p99_us"]),
@@ -1023,7 +1100,7 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
 
     # One recording serves all sections: the loop needs the N cycles (plus the naive loop's
     # margin), the replay the whole duration.
-    needed_s = (cycles * (1.0 + NAIVE_FEED_MARGIN) + 20) * period
+    needed_s = (max(cycles, OUTAGE_RUN_CYCLES) * (1.0 + NAIVE_FEED_MARGIN) + 20) * period
     record_s = max(replay_minutes * 60.0, needed_s)
     _say(progress, f"recording {record_s:.0f} s of closed-loop sensor traffic")
     traffic = record_sensor_traffic(config, record_s, seed, mode, progress)
@@ -1040,6 +1117,9 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
         loop = bench_clock_loop(config, traffic, cycles, mode)
         _say(progress, f"sensor-trigger loop, {cycles} cycles")
         sensor = bench_sensor_loop(config, traffic, cycles, mode)
+        _say(progress, f"sensor-trigger loop with a {OUTAGE_CYCLES * period * 1e3:.0f} ms sensor outage, "
+                       f"{OUTAGE_RUN_CYCLES} cycles")
+        outage = bench_sensor_outage(config, traffic, mode)
         _say(progress, f"Ratekeeper-style loop, {cycles} cycles")
         ratekeeper = bench_ratekeeper_loop(config, traffic, cycles, mode)
         _say(progress, f"naive sleep loop, {cycles} cycles")
@@ -1059,6 +1139,7 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
         replay_ = bench_replay(config, log_path, Path(tmp) / "out.log", replay_traffic.duration_s,
                                repeats, progress)
         replay_["log_bytes"] = size
+        replay_["log_frames"] = len(replay_traffic.frames)
 
     loops = {"clock": loop, "sensor": sensor, "baseline_ratekeeper": ratekeeper,
              "baseline_naive": naive}
@@ -1067,6 +1148,7 @@ def _run_sections(config, cycles, replay_minutes, plant_seconds, repeats, seed, 
         "loop": loops,
         "cycle_compute_us": {**_percentiles(compute, 1e6), "cycles": len(compute), **stages},
         "latency_us": latency,
+        "sensor_outage": outage,
         "plant_realtime_factor": plant["realtime_factor"],
         "plant": plant,
         "replay": replay_,
@@ -1108,7 +1190,13 @@ def format_text(r: dict) -> str:
         row(f"start_jitter_{q}_us", [loops[n]["start_jitter_us"][q] for n in names], ".0f")
     for q in ("p50", "p99"):
         row(f"latency rx->cmd {q} us", [r["latency_us"][n][q] for n in names], ".0f")
+    past = loops["sensor"]["past_fallback_deadline_ms"]
+    lock = r["sensor_outage"]["lock"]
+    regained = lock["regained_after_outage_ended_s"]
     lines += [
+        f"sensor cycle start past its fallback deadline: p50 {past['p50']:.3f} ms, p99 {past['p99']:.3f} ms",
+        f"sensor lock after a {lock['outage_ms']:.0f} ms outage: "
+        + ("not regained" if regained is None else f"regained {regained * 1e3:.0f} ms after it ended"),
         f"cycle compute: p50 {cyc['p50']:.0f} us, p99 {cyc['p99']:.0f} us, max {cyc['max']:.0f} us",
     ]
     for name, s in cyc["stages_us"].items():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -58,6 +59,40 @@ def test_loop_figures_for_triggers_and_baselines(result):
     assert isinstance(sensor["fallbacks"], int) and 0 <= sensor["fallbacks"] <= BENCH_CYCLES
     assert all(result["loop"][n]["fallbacks"] is None for n in LOOPS if n != "sensor")
     assert isinstance(sensor["locked_at_end"], bool)
+    past = sensor["past_fallback_deadline_ms"]
+    assert _is_number(past["p50"]) and past["p50"] <= past["p99"] <= past["max"]
+
+
+def test_the_outage_run_goes_on_fallbacks_and_reports_the_lock(result):
+    outage = result["sensor_outage"]
+    assert outage["cycles"] == bench.OUTAGE_RUN_CYCLES
+    # every silent period is served: a fallback cycle, or an overrun if the machine stalled
+    assert outage["fallbacks"] + outage["overruns"] >= bench.OUTAGE_CYCLES - 1
+    lock = outage["lock"]
+    assert lock["outage_ms"] == pytest.approx(bench.OUTAGE_CYCLES * result["parameters"]["period_s"] * 1e3)
+    assert isinstance(lock["locked_before"], bool)
+    if lock["locked_before"]:       # ten silent slots are more than the trigger tolerates
+        assert _is_number(lock["lost_after_outage_began_ms"]) and lock["lost_after_outage_began_ms"] >= 0
+    regained = lock["regained_after_outage_ended_s"]
+    assert regained is None or (_is_number(regained) and regained >= 0)
+    assert "latency_us" not in outage
+
+
+def test_the_feeder_stays_silent_through_its_outage():
+    bus_a, bus_b = bench._open_pair()
+    per_cycle = [[(0.001, 0x110, bytes([k % 256]))] for k in range(12)]
+    try:
+        clock = time.monotonic
+        feeder = bench._Feeder(bus_a, per_cycle, 0.002, clock(), 12, clock, outage=(4, 8))
+        feeder.run()
+        received = []
+        while (msg := bus_b.recv(timeout=0.0)) is not None:
+            received.append(msg.data[0])
+    finally:
+        bus_a.shutdown()
+        bus_b.shutdown()
+    assert received == [0, 1, 2, 3, 8, 9, 10, 11]
+    assert feeder.outage_began_at is not None and feeder.outage_ended_at >= feeder.outage_began_at
 
 
 def test_the_start_jitter_is_the_distance_from_the_achieved_schedule():
@@ -94,8 +129,9 @@ def test_cycle_compute_latency_plant_replay(result):
     rep = result["replay"]
     for key in ("frames_per_s", "baseline_decode_frames_per_s", "ratio_to_baseline", "x_realtime"):
         assert _is_number(rep[key]) and rep[key] > 0, key
-    # every recorded sensor frame of the log was replayed, and 100 Hz cycles covered it
-    assert rep["frames"] == result["traffic"]["frames"] >= 3 * rep["cycles"]
+    # every sensor frame of the log was replayed, and 100 Hz cycles covered it
+    assert rep["frames"] == rep["log_frames"] >= 3 * rep["cycles"]
+    assert rep["log_frames"] <= result["traffic"]["frames"]
     assert abs(rep["cycles"] - rep["log_duration_s"] / result["parameters"]["period_s"]) <= 1
 
 
@@ -220,3 +256,27 @@ def test_stage_instrumentation_leaves_no_trace(config):
     assert timer.calls["cycle"] == traffic.cycles
     timer.restore()
     assert [_callables(o) for o in objects] == before
+
+
+class _OutageTimes:
+    def __init__(self, began, ended):
+        self.outage_began_at, self.outage_ended_at = began, ended
+
+
+@pytest.mark.parametrize("changes, expected", [
+    # locked at 0.1, lost 30 ms into the outage, regained 0.25 s after it ended
+    ([(0.1, True), (1.03, False), (1.35, True)], (True, 30.0, 0.25)),
+    # never lost: nothing to regain
+    ([(0.1, True)], (True, None, 0.0)),
+    # lost and never regained in the run
+    ([(0.1, True), (1.03, False)], (True, 30.0, None)),
+    # never locked before the outage
+    ([(1.35, True)], (False, None, 0.25)),
+])
+def test_the_outage_lock_figures_come_from_the_lock_changes(changes, expected):
+    lock = bench._outage_lock(changes, _OutageTimes(1.0, 1.1), (100, 110), 0.01)
+    assert lock["outage_ms"] == pytest.approx(100.0)
+    got = (lock["locked_before"], lock["lost_after_outage_began_ms"], lock["regained_after_outage_ended_s"])
+    assert got[0] == expected[0]
+    for value, want in zip(got[1:], expected[1:]):
+        assert value == (None if want is None else pytest.approx(want))
