@@ -17,6 +17,13 @@ PREEMPT_RT kernel, that deliver the CAN frames the loop waits for), set by syste
 pins it to the last CPU of the machine that renders the unit (render on the target), away from
 core 0 and its housekeeping. Values in the configuration win over these defaults.
 
+The service's cycle trigger is ``SERVICE_TRIGGER``, ``clock`` (the fixed 10 ms grid);
+``service print|install --trigger sensor`` renders a unit whose cycle starts on the complete
+sensor set instead (the tracked clock deadline as its fallback). The sensor trigger cuts the
+age of the command tenfold (``hil bench``), but in the real-time HIL runs of
+docs/results/trigger.md it did not ride or hold the road measurably better (the wheel-hop tire
+load was about 3 % higher), so it is not the default.
+
 A service on a ``virtual`` or ``udp_multicast`` bus talks to no vehicle: ``install`` refuses it
 (exit 2, naming ``[bus]``), ``print`` warns. ``install`` writes the unit into a unit
 directory (keeping the previous one as ``<unit>.previous`` for a roll-back); enabling and starting
@@ -52,6 +59,9 @@ DEFAULT_WATCHDOG_S = 1.0
 DEFAULT_SERVICE_ROTATE_BYTES = 64 << 20
 # SCHED_FIFO priority of the service when runtime.realtime_priority is 0 (see the docstring)
 SERVICE_REALTIME_PRIORITY = 49
+# --trigger of the service (see the docstring); what `service print|install --trigger` may set
+SERVICE_TRIGGER = "clock"
+SERVICE_TRIGGERS = ("clock", "sensor")
 # buses that reach no vehicle: a service on them is a configuration mistake
 NON_VEHICLE_INTERFACES = ("virtual", "udp_multicast")
 PLACEHOLDER = re.compile(r"@[A-Z_]+@")
@@ -125,8 +135,12 @@ def _realtime_lines(config, service_cpu: int | None) -> tuple[str, str]:
 def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.PathLike = DEFAULT_LOG_PATH,
                 python: str | None = None, watchdog_s: float = DEFAULT_WATCHDOG_S,
                 user: str | None = None, listen_only: bool = False,
-                extra_args: Sequence[str] = (), service_cpu: int | None = None) -> str:
-    """The unit text for ``config`` (a validated ``Config``) loaded from ``config_path``."""
+                extra_args: Sequence[str] = (), service_cpu: int | None = None,
+                trigger: str = SERVICE_TRIGGER) -> str:
+    """The unit text for ``config`` (a validated ``Config``) loaded from ``config_path``;
+    ``trigger``: the runner's ``--trigger`` (one of SERVICE_TRIGGERS)."""
+    if trigger not in SERVICE_TRIGGERS:
+        raise ValueError(f"trigger {trigger!r}: give one of {', '.join(SERVICE_TRIGGERS)}")
     if watchdog_s < 20 * config.runtime.period_s:
         raise ConfigError("--watchdog-sec", watchdog_s,
                           f"must be at least 20 control periods ({20 * config.runtime.period_s:g} s)")
@@ -140,7 +154,7 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
     realtime_lines, cpu_line = _realtime_lines(config, service_cpu)
     user_lines = (f"User={user}" if user else
                   "# No fixed account: a transient system user owns the log directory\nDynamicUser=yes")
-    args = list(extra_args) + (["--listen-only"] if listen_only else [])
+    args = ["--trigger", trigger, *extra_args] + (["--listen-only"] if listen_only else [])
     if config.logging.rotate_max_bytes == 0:
         args += ["--log-rotate-bytes", str(DEFAULT_SERVICE_ROTATE_BYTES)]
     # LimitMEMLOCK=infinity in the unit lets the runner lock its memory (mlockall).
@@ -194,6 +208,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help=f"systemd WatchdogSec (default {DEFAULT_WATCHDOG_S:g})")
     parser.add_argument("--user", default=None, help="run as this account (default: DynamicUser)")
     parser.add_argument("--python", default=None, help="interpreter (default: this one)")
+    parser.add_argument("--trigger", choices=SERVICE_TRIGGERS, default=SERVICE_TRIGGER,
+                        help=f"the controller's cycle trigger (default {SERVICE_TRIGGER}: the fixed 10 ms "
+                             "grid; sensor: on the complete sensor set, the clock deadline as fallback)")
     parser.add_argument("--listen-only", action="store_true",
                         help="shadow deployment: the service receives and computes but never sends")
     return parser.parse_args(argv)
@@ -218,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     if warning is not None:
         print(f"# warning: {warning}", file=sys.stderr)
     text = render_unit(config, config_path=config_path, log_path=args.log, python=args.python,
-                       watchdog_s=args.watchdog_sec, user=args.user, listen_only=args.listen_only)
+                       watchdog_s=args.watchdog_sec, user=args.user, listen_only=args.listen_only,
+                       trigger=args.trigger)
     if args.action == "print":
         sys.stdout.write(text)
         return 0

@@ -376,7 +376,7 @@ def test_unit_carries_the_service_contract(tmp_path):
                      "KillSignal=SIGTERM",
                      "CPUAffinity=2 3", "BindsTo=sys-subsystem-net-devices-can1.device",
                      f"ExecStart=/opt/susp/venv/bin/python -m firmware_py run --config {user} "
-                     "--log /var/log/susp/can.log --listen-only "
+                     "--log /var/log/susp/can.log --trigger clock --listen-only "
                      f"--log-rotate-bytes {service.DEFAULT_SERVICE_ROTATE_BYTES} --lock-memory "
                      f"--status-file {service.STATUS_FILE_PATH} --state-file {service.LEARNT_STATE_PATH}",
                      "LimitMEMLOCK=infinity", "RuntimeDirectory=susp-controller",
@@ -389,6 +389,14 @@ def test_unit_carries_the_service_contract(tmp_path):
     assert parsed.log_rotate_bytes == service.DEFAULT_SERVICE_ROTATE_BYTES and parsed.lock_memory
     assert parsed.status_file == service.STATUS_FILE_PATH
     assert parsed.state_file == service.LEARNT_STATE_PATH
+    # The service runs the clock trigger unless told otherwise; the sensor trigger on request.
+    assert parsed.trigger == service.SERVICE_TRIGGER == "clock"
+    sensor_unit = service.render_unit(cfg, config_path=user, trigger="sensor")
+    sensor_start = next(line for line in sensor_unit.splitlines() if line.startswith("ExecStart="))
+    sensor_argv = shlex.split(sensor_start.split("=", 1)[1])
+    assert runner.build_parser().parse_args(sensor_argv[sensor_argv.index("run") + 1:]).trigger == "sensor"
+    with pytest.raises(ValueError):
+        service.render_unit(cfg, config_path=user, trigger="lockstep")
     # A configuration that rotates on its own is left to do so.
     rotating = tmp_path / "rotating.toml"
     rotating.write_text(user.read_text() + "[logging]\nrotate_max_bytes = 1000000\n")
@@ -401,9 +409,13 @@ def test_unit_carries_the_service_contract(tmp_path):
     assert service.main(["install", "--config", str(user), "--unit-dir", str(unit_dir)]) == 0
     installed = (unit_dir / service.UNIT_NAME).read_text()
     assert "--listen-only" not in installed and "LimitRTPRIO=60" in installed
+    assert " --trigger clock " in installed
     assert service.main(["install", "--config", str(user), "--unit-dir", str(unit_dir),
                          "--listen-only"]) == 0
     assert (unit_dir / (service.UNIT_NAME + ".previous")).read_text() == installed
+    assert service.main(["install", "--config", str(user), "--unit-dir", str(unit_dir),
+                         "--trigger", "sensor"]) == 0
+    assert " --trigger sensor " in (unit_dir / service.UNIT_NAME).read_text()
     with pytest.raises(ConfigError):                   # no unit pointing to nothing
         service.main(["install", "--config", str(tmp_path / "missing.toml"),
                       "--unit-dir", str(tmp_path / "other")])
