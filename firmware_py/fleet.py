@@ -43,6 +43,7 @@ EXIT_FAILED = 3
 EXIT_INTERRUPTED = 130
 
 MANIFEST = "manifest.jsonl"
+LOCK = ".replay-batch.lock"
 REPLAYS = "replays"
 SUMMARY_SUFFIX = ".summary.json"
 PARTIAL = ".partial"
@@ -486,7 +487,6 @@ def run_batch(inputs: list[str], out_dir: Path, *, reference_dir: Path | None = 
     """Replay every log the inputs name into ``out_dir``, skipping those the manifest has done;
     writes ``report.md`` (and plots; ``report=False``: not). ``executor``: one to use instead of
     making one."""
-    from firmware_py.executor import make_executor, run_ordered  # noqa: PLC0415
 
     started = time.perf_counter()
     out_dir = out_dir.resolve()   # workers elsewhere (Dask) see the same paths on a shared disk
@@ -496,6 +496,34 @@ def run_batch(inputs: list[str], out_dir: Path, *, reference_dir: Path | None = 
         config_path = str(Path(config_path).resolve())
     keys, tasks = plan(inputs, out_dir, reference_dir=reference_dir, config_path=config_path,
                        mode=mode, output_format=output_format, time_tolerance_s=time_tolerance_s)
+    with exclusive_run(out_dir):
+        return _run_planned(out_dir, keys, tasks, workers=workers, scheduler=scheduler,
+                            retries=retries, progress=progress, executor=executor, report=report,
+                            started=started)
+
+
+@contextlib.contextmanager
+def exclusive_run(out_dir: Path):
+    """One run per output directory: a second one would take the first one's temporary files
+    for those of dead workers, and both would replay the same logs."""
+    import fcntl  # noqa: PLC0415
+
+    fd = os.open(out_dir / LOCK, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BatchUsageError(f"{out_dir}: another replay-batch is writing this directory: "
+                                  "wait for it, or give another --out") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _run_planned(out_dir: Path, keys: list[dict], tasks: list[ReplayTask], *, workers, scheduler,
+                 retries, progress, executor, report, started) -> BatchResult:
+    from firmware_py.executor import make_executor, run_ordered  # noqa: PLC0415
+
     done = read_manifest(out_dir)
     records: list[dict | None] = [None] * len(tasks)
     todo = []
@@ -529,10 +557,16 @@ def run_batch(inputs: list[str], out_dir: Path, *, reference_dir: Path | None = 
             executor = make_executor(min(workers, len(todo)), scheduler, retries=retries)
         try:
             run_ordered(executor, replay_task, [tasks[i] for i in todo], on_done=finished)
-        finally:
+        except BaseException:
+            # interrupted (or the cluster lost): what finished is in the manifest; do not wait
+            # for the rest
             meter.close()
             if own:
-                executor.shutdown()
+                executor.shutdown(wait=False, cancel_futures=True)
+            raise
+        meter.close()
+        if own:
+            executor.shutdown()
         _remove_partials([tasks[i] for i in todo])
     result = BatchResult([r for r in records if r is not None], skipped,
                          time.perf_counter() - started)

@@ -301,3 +301,13 @@ def test_a_scheduler_without_the_fleet_extra_names_the_extra(tmp_path, logs):
     assert proc.returncode == 2
     assert proc.stderr.strip() == ("error: 'replay-batch --scheduler local' needs the [fleet] extra: "
                                    "pip install 'susp-controller[fleet]'")
+
+
+def test_a_second_run_on_the_same_directory_is_refused(tmp_path, logs, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    with fleet.exclusive_run(out.resolve()):
+        assert fleet.main([str(logs[0]), "--out", str(out), "--workers", "0", "--quiet"]) == fleet.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "another replay-batch is writing" in err
+    assert fleet.main([str(logs[0]), "--out", str(out), "--workers", "0", "--quiet"]) == fleet.EXIT_OK
