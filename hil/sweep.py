@@ -23,8 +23,9 @@ Outputs: ``sweep.csv`` (``sweep.parquet`` too when pyarrow is installed), ``swee
 matplotlib ``metric_vs_<parameter>.png`` (each metric against each parameter, one line per
 controller and case, mean over seeds) and ``pareto_<case>.png`` (comfort, the seat's ISO 2631 Wk
 weighted vertical r.m.s., against road holding, the largest dynamic tire load r.m.s., with the
-Pareto front of the grid's settings). Exit status: 0 ok, 2 usage (grid, configuration, missing
-extra), 3 a run failed or an output could not be written.
+Pareto front of the grid's settings). A run that fails is a row with its ``error`` (and a line
+on stderr); the others finish. Exit status: 0 ok, 2 usage (grid, configuration, missing extra),
+3 a run failed or an output could not be written.
 """
 from __future__ import annotations
 
@@ -146,9 +147,16 @@ def parse_grid(text: str, source: str = "grid") -> Grid:
                                   "\"section.key\", e.g. \"controller.zeta_heave\"")
         params[key] = tuple(values)
     duration = raw.get("duration_s")
+    if duration is not None and not (isinstance(duration, (int, float)) and duration > 0):
+        raise SweepUsageError(f"{source}: duration_s = {duration!r}: give seconds > 0")
+    vehicle = str(raw.get("vehicle", "nominal"))
+    from plant_sim.params import load_vehicle  # noqa: PLC0415
+    try:
+        load_vehicle(vehicle)
+    except ValueError as exc:
+        raise SweepUsageError(f"{source}: {exc}") from None
     return Grid(controllers, tracks, speeds, seeds,
-                None if duration is None else float(duration), str(raw.get("vehicle", "nominal")),
-                params)
+                None if duration is None else float(duration), vehicle, params)
 
 
 def overrides_of(setting: dict) -> dict:
@@ -186,20 +194,26 @@ def points_of(grid: Grid, out_dir: Path, config_path: str | None = None) -> list
 
 
 def run_point(point: Point) -> dict:
-    """One closed-loop run; its row of the table (no wall-clock value)."""
+    """One closed-loop run; its row of the table (no wall-clock value). A run that raises gives
+    a row with its ``error`` and no metrics: one failed run does not lose the others."""
     from hil.harness import run_closed_loop  # noqa: PLC0415  (imported in the worker)
 
-    m = run_closed_loop(point.config, point.controller, point.track, point.speed_kmh,
-                        point.duration_s, point.seed, out_dir=Path(point.out_dir),
-                        write_report=False, vehicle=point.vehicle)
+    head = {"index": point.index, **dict(point.setting), "controller": point.controller,
+            "track": point.track}
+    try:
+        m = run_closed_loop(point.config, point.controller, point.track, point.speed_kmh,
+                            point.duration_s, point.seed, out_dir=Path(point.out_dir),
+                            write_report=False, vehicle=point.vehicle)
+    except Exception as exc:  # noqa: BLE001 - reported in the table and by the exit status
+        return {**head, "speed_kmh": point.speed_kmh, "seed": point.seed,
+                "error": f"{type(exc).__name__}: {exc}"}
     values = {
         "heave_rms": m["heave_rms"], "pitch_rms": m["pitch_rms"], "roll_rms": m["roll_rms"],
         "seat_wk_rms": m["aw_seat"]["z"], "seat_aw_total": m["aw_seat"]["total"],
         "dtl_rms_max_kN": m["dtl_rms_max_kN"], "rattlespace_max_pct": m["rattlespace_max_pct"],
         "end_stop_hits_total": m["end_stop_hits_total"], "lift_off_s": m["lift_off_s"],
     }
-    return {"index": point.index, **dict(point.setting), "controller": point.controller,
-            "track": point.track, "speed_kmh": m["speed_kmh"], "seed": point.seed,
+    return {**head, "speed_kmh": m["speed_kmh"], "seed": point.seed,
             "evaluated_s": m["evaluated_s"], **{k: float(v) for k, v in values.items()}}
 
 
@@ -257,7 +271,7 @@ def table_csv(rows: list[dict]) -> str:
 def table_markdown(rows: list[dict], parameters: list[str]) -> str:
     columns = ["index", *parameters, "controller", "track", "speed_kmh", "seed",
                *(m for m, _ in METRICS)]
-    lines = ["# Sweep", "", f"{len(rows)} runs. Metrics:", ""]
+    lines = ["# Sweep", "", f"{len(rows)} runs done. Metrics:", ""]
     lines += [f"- `{m}`: {text}" for m, text in METRICS]
     lines += ["", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
@@ -373,11 +387,18 @@ def draw_plots(rows: list[dict], parameters: list[str], out_dir: Path) -> list[s
 
 def write_outputs(rows: list[dict], grid: Grid, out_dir: Path) -> dict:
     parameters = list(grid.parameters)
+    ok = [r for r in rows if "error" not in r]
+    failed = [r for r in rows if "error" in r]
     (out_dir / "sweep.csv").write_text(table_csv(rows), "utf-8")
     parquet = write_parquet(rows, out_dir / "sweep.parquet")
-    plots = draw_plots(rows, parameters, out_dir)
-    md = table_markdown(rows, parameters)
-    means = mean_over_seeds(rows, parameters)
+    plots = draw_plots(ok, parameters, out_dir)
+    md = table_markdown(ok, parameters)
+    if failed:
+        md += "\n## Failed runs\n\n" + "".join(
+            f"- {r['index']}: {r['controller']} on {r['track']} "
+            f"({', '.join(f'{p}={r[p]}' for p in parameters) or 'defaults'}, seed {r['seed']}): "
+            f"{r['error']}\n" for r in failed)
+    means = mean_over_seeds(ok, parameters)
     md += "\n## Pareto fronts (comfort vs road holding, mean over seeds)\n\n"
     for case in sorted({case_of(r) for r in means}):
         members = [r for r in means if case_of(r) == case]
@@ -392,7 +413,7 @@ def write_outputs(rows: list[dict], grid: Grid, out_dir: Path) -> dict:
     if not parquet:
         md += "\n(sweep.parquet: not written, pyarrow is not installed)\n"
     (out_dir / "sweep.md").write_text(md, "utf-8")
-    return {"runs": len(rows), "parquet": parquet, "plots": plots}
+    return {"runs": len(rows), "failed": len(failed), "parquet": parquet, "plots": plots}
 
 
 def run_sweep(grid: Grid, out_dir: Path, *, config_path: str | None = None,
@@ -465,6 +486,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: a run failed: {type(exc).__name__}: {exc} (-v for the traceback)",
               file=sys.stderr)
         return EXIT_FAILED
-    print(json.dumps({"runs": len(rows), "table": str(args.out / "sweep.csv"),
-                      "markdown": str(args.out / "sweep.md")}))
-    return EXIT_OK
+    failed = [r for r in rows if "error" in r]
+    for r in failed:
+        print(f"error: run {r['index']} ({r['controller']}, {r['track']}, seed {r['seed']}): "
+              f"{r['error']}", file=sys.stderr)
+    print(json.dumps({"runs": len(rows), "failed": len(failed),
+                      "table": str(args.out / "sweep.csv"), "markdown": str(args.out / "sweep.md")}))
+    return EXIT_FAILED if failed else EXIT_OK

@@ -74,10 +74,30 @@ def test_the_table_is_the_same_bytes_on_every_executor(tmp_path):
     assert (tmp_path / "here" / "metric_vs_controller.zeta_heave.png").stat().st_size > 0
 
 
+def test_a_failed_run_is_a_row_with_its_error_and_the_table_lists_it(tmp_path):
+    from firmware_py.config import load_config
+
+    grid = sweep.parse_grid(GRID)
+    bad = sweep.Point(0, (("controller.zeta_heave", 0.4),), "sky-ra", "no-such-track", 10.0, 1, 1.0,
+                      "nominal", load_config(), str(tmp_path / "runs" / "bad"))
+    row = sweep.run_point(bad)
+    assert "no-such-track" in row["error"] and "heave_rms" not in row
+    good = {"index": 1, "controller.zeta_heave": 0.4, "controller": "sky-ra", "track": "iso-rough",
+            "speed_kmh": 10.0, "seed": 1, "evaluated_s": 1.0,
+            **{m: 1.0 for m, _ in sweep.METRICS}}
+    info = sweep.write_outputs([row, good], grid, tmp_path)
+    assert info["failed"] == 1 and info["runs"] == 2
+    md = (tmp_path / "sweep.md").read_text("utf-8")
+    assert "## Failed runs" in md and "no-such-track" in md
+    assert (tmp_path / "sweep.csv").read_text("utf-8").count("\n") == 3
+
+
 @pytest.mark.parametrize("text, needle", [
     ('controllers = ["sky-ra"]\ntracks = ["moon"]\n', "unknown track 'moon'"),
     ('controllers = ["warp-drive"]\ntracks = ["iso-rough"]\n', "unknown controller"),
     ('controllers = ["sky-ra"]\n', "'tracks' is missing"),
+    ('controllers = ["sky-ra"]\ntracks = ["iso-rough"]\nvehicle = "tank"\n', "unknown vehicle 'tank'"),
+    ('controllers = ["sky-ra"]\ntracks = ["iso-rough"]\nduration_s = -1\n', "duration_s = -1"),
     ('controllers = ["sky-ra"]\ntracks = ["iso-rough"]\nspeed = [1]\n', "unknown key(s) speed"),
     ('controllers = ["sky-ra"]\ntracks = ["iso-rough"]\n[parameters]\n"controller.zeta_heav" = [1.0]\n',
      "zeta_heav"),
