@@ -22,7 +22,7 @@ The service's cycle trigger is ``SERVICE_TRIGGER``, ``clock`` (the fixed 10 ms g
 sensor set instead (the tracked clock deadline as its fallback). The sensor trigger cuts the
 age of the command tenfold (``hil bench``), but in the real-time HIL runs of
 docs/results/trigger.md it did not ride or hold the road measurably better (the wheel-hop tire
-load was about 3 % higher), so it is not the default.
+load was 2.5-2.9 % higher), so it is not the default.
 
 A service on a ``virtual`` or ``udp_multicast`` bus talks to no vehicle: ``install`` refuses it
 (exit 2, naming ``[bus]``), ``print`` warns. ``install`` writes the unit into a unit
