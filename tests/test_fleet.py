@@ -311,3 +311,12 @@ def test_a_second_run_on_the_same_directory_is_refused(tmp_path, logs, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "another replay-batch is writing" in err
     assert fleet.main([str(logs[0]), "--out", str(out), "--workers", "0", "--quiet"]) == fleet.EXIT_OK
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_other_output_formats_are_the_bytes_of_a_single_replay(tmp_path, logs, suffix):
+    fleet.run_batch([str(logs[0])], tmp_path / "out", workers=0, output_format=suffix,
+                    progress=False)
+    single = tmp_path / f"single{suffix}"
+    rp.replay(logs[0], single, load_config())
+    assert (tmp_path / "out" / "replays" / f"{logs[0].stem}{suffix}").read_bytes() == single.read_bytes()
