@@ -1278,7 +1278,7 @@ def _fleet_main(config, args) -> int:
     from hil import bench_fleet  # noqa: PLC0415
 
     fleet = bench_fleet.bench_fleet(
-        config, seed=args.seed, progress=not args.quiet,
+        config, seed=args.seed, progress=not args.quiet, repeats=args.repeats,
         logs=bench_fleet.QUICK_LOGS if args.quick else bench_fleet.DEFAULT_LOGS,
         log_minutes=(args.replay_minutes or (bench_fleet.QUICK_LOG_MINUTES if args.quick
                                              else bench_fleet.DEFAULT_LOG_MINUTES)))

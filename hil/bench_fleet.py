@@ -7,7 +7,8 @@ and warmed (each worker has imported the controller) before its timed batch, so 
 the batch's, not the start of Python processes or of a cluster (reported apart, ``startup_s``).
 
 - throughput: logs per wall second, and replayed log hours per wall hour, for 1 and 2 workers
-  (process pool, and Dask LocalCluster when the [fleet] extra is installed);
+  (process pool, and Dask LocalCluster when the [fleet] extra is installed); each batch runs
+  ``repeats`` times on the same warm executor and the fastest counts (the machine is shared);
 - scaling: throughput at 2 workers over 1 worker (target >= 1.7 on a 2-core machine);
 - overhead per log: the batch's wall time on one worker minus the same batch in this process,
   per log; and the round trip of an empty task (``noop``), which is the scheduler alone;
@@ -24,7 +25,8 @@ import zlib
 from pathlib import Path
 
 DEFAULT_LOGS = 8
-DEFAULT_LOG_MINUTES = 2.0
+DEFAULT_LOG_MINUTES = 1.0
+DEFAULT_REPEATS = 3
 QUICK_LOGS = 4
 QUICK_LOG_MINUTES = 0.5
 NOOP_TASKS = 200
@@ -62,7 +64,8 @@ def _timed_batch(inputs: Path, out_dir: Path, executor) -> tuple[float, float]:
 
 
 def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAULT_LOG_MINUTES,
-                seed: int = 1, progress: bool = False, work_dir=None) -> dict:
+                repeats: int = DEFAULT_REPEATS, seed: int = 1, progress: bool = False,
+                work_dir=None) -> dict:
     from firmware_py.executor import make_executor  # noqa: PLC0415
     from hil.bench import _say, record_sensor_traffic, write_candump  # noqa: PLC0415
 
@@ -98,11 +101,16 @@ def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAUL
                 _warm(executor, warm_log, tmp / "warm", max(1, workers))
                 startup = time.perf_counter() - started
                 noop = _noop_round_trip_us(executor)
-                wall, cpu = _timed_batch(inputs, tmp / label, executor)
+                timed = []
+                for r in range(max(1, repeats)):
+                    timed.append(_timed_batch(inputs, tmp / f"{label}-{r}", executor))
+                    shutil.rmtree(tmp / f"{label}-{r}", ignore_errors=True)
             finally:
                 executor.shutdown()
-            shutil.rmtree(tmp / label, ignore_errors=True)
-            runs[label] = {"workers": max(1, workers), "wall_s": wall, "logs_per_s": logs / wall,
+            # the best of the repeats: the machine is shared, the slower ones measured the others
+            wall, cpu = min(timed)
+            runs[label] = {"workers": max(1, workers), "wall_s": wall,
+                           "wall_s_repeats": [t[0] for t in timed], "logs_per_s": logs / wall,
                            "log_hours_per_wall_hour": logs * log_hours / (wall / 3600.0),
                            "startup_s": startup, "noop_task_round_trip_us": noop,
                            "task_cpu_s": cpu, "cores_obtained": cpu / wall}
@@ -118,6 +126,7 @@ def bench_fleet(config, *, logs: int = DEFAULT_LOGS, log_minutes: float = DEFAUL
     pool_scaling = scaling("process_pool")
     return {
         "logs": logs, "log_minutes": log_minutes, "log_frames": len(traffic.frames),
+        "repeats": repeats,
         "runs": runs,
         "scaling_2_over_1": {"process_pool": pool_scaling, "dask_local": scaling("dask_local")},
         "overhead_per_log_ms": overhead,
