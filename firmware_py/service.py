@@ -20,9 +20,9 @@ core 0 and its housekeeping. Values in the configuration win over these defaults
 The service's cycle trigger is ``SERVICE_TRIGGER``, ``clock`` (the fixed 10 ms grid);
 ``service print|install --trigger sensor`` renders a unit whose cycle starts on the complete
 sensor set instead (the tracked clock deadline as its fallback). The sensor trigger cuts the
-age of the command tenfold (``hil bench``), but in the real-time HIL runs of
-docs/results/trigger.md it did not ride or hold the road measurably better (the wheel-hop tire
-load was 2.5-2.9 % higher), so it is not the default.
+age of the command tenfold (``hil bench``), but that is a trade, not a gain in every respect
+(docs/results/trigger.md): a few per cent less heave on a rough road, a few per cent more
+dynamic tire load at wheel hop. So it is not the default.
 
 A service on a ``virtual`` or ``udp_multicast`` bus talks to no vehicle: ``install`` refuses it
 (exit 2, naming ``[bus]``), ``print`` warns. ``install`` writes the unit into a unit
