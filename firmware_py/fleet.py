@@ -51,7 +51,6 @@ MAX_COUNTED_DIFFERENCES = 1000
 FIRST_DIFFERENCES = 5
 OUTPUT_FORMATS = (".log", ".asc", ".blf")
 MANIFEST_SUFFIXES = (".txt", ".lst", ".list", ".manifest")
-WORST_SHOWN = 25
 
 
 class BatchUsageError(ValueError):
@@ -448,9 +447,10 @@ class BatchResult:
 def plan(inputs: list[str], out_dir: Path, *, reference_dir: Path | None, config_path: str | None,
          mode: str | None, output_format: str = ".log",
          time_tolerance_s: float = 1e-6) -> tuple[list[dict], list[ReplayTask]]:
-    # a rerun with DIR inside an input directory must not take its own outputs for logs
+    # DIR or REFDIR inside an input directory: their replay outputs are not logs to replay
+    outputs = [out_dir] + ([reference_dir.resolve()] if reference_dir is not None else [])
     items = [i for i in expand_inputs(inputs)
-             if _is_url(i) or not Path(os.path.realpath(i)).is_relative_to(out_dir)]
+             if _is_url(i) or not any(Path(os.path.realpath(i)).is_relative_to(d) for d in outputs)]
     if not items:
         raise BatchUsageError(f"{' '.join(inputs)}: no log found: give logs, directories of logs, "
                               "globs or a list file (.txt) of logs")

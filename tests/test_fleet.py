@@ -245,6 +245,17 @@ def test_compare_finds_a_changed_reference_and_ranks_it_first(tmp_path, logs):
     assert worst and logs[2].name in worst[0]
 
 
+def test_output_directories_inside_the_input_directory_are_not_read_back(tmp_path, logs):
+    inputs = tmp_path / "logs"
+    inputs.mkdir()
+    shutil.copy2(logs[0], inputs / logs[0].name)
+    first = fleet.run_batch([str(inputs)], inputs / "ref", workers=0, progress=False)
+    again = fleet.run_batch([str(inputs)], inputs / "out", reference_dir=inputs / "ref",
+                            workers=0, progress=False)
+    assert len(first.records) == len(again.records) == 1
+    assert again.records[0]["summary"]["compare"]["different"] is False
+
+
 def test_a_list_file_and_a_glob_name_the_same_logs(tmp_path, logs):
     listing = tmp_path / "logs.txt"
     listing.write_text("# fleet logs\n" + "\n".join(os.path.relpath(p, tmp_path) for p in logs) + "\n")
