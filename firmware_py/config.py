@@ -99,6 +99,16 @@ class ComfortConfig:
     lift_off_full: float = spec(0.0, 2.0, doc="... and where it is fully ground-hook; <= onset = guard off")
     end_stop_zone_m: float = spec(0.0, 0.2, doc="last part of the strut stroke where the end-stop guard firms; 0 = off")
     end_stop_horizon_s: float = spec(0.0, 1.0, doc="the remaining stroke is predicted this far ahead")
+    groundhook_zeta: float = spec(0.0, 5.0, doc="wheel-hop guard: ground-hook force, fraction of the wheel-hop "
+                                  "critical damping; 0 = off")
+    groundhook_highpass_hz: float = spec(0.1, 40.0, doc="corner of the high-pass that isolates the strut's "
+                                         "wheel-hop band")
+    groundhook_fraction_onset: float = spec(0.0, 1.0, doc="share of the strut-velocity mean square above the "
+                                            "high-pass where the wheel-hop guard starts")
+    groundhook_fraction_full: float = spec(0.0, 1.0, doc="... and where it is fully on; <= onset = always on")
+    groundhook_min_speed_m_per_s: float = spec(0.0, 1.0, doc="strut-velocity r.m.s. the guard needs (it is off "
+                                               "below half of it): sensor noise alone is broadband")
+    groundhook_envelope_hz: float = spec(0.01, 10.0, doc="one-pole average of the squared velocities")
 
 
 @dataclass(frozen=True)

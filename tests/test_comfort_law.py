@@ -14,7 +14,7 @@ from firmware_py.config import load_config
 from firmware_py.control import ControlLaw
 from firmware_py.control.allocation import ForceAllocator, SaturationAwareAllocator, fill_allocation_matrix
 from firmware_py.control.comfort import (end_stop_firmness, force_bounds, lift_off_weight,
-                                         mixed_sh_add_signal, roll_critical_with_bars)
+                                         mixed_sh_add_signal, roll_critical_with_bars, wheel_hop_weight)
 from firmware_py.control import skyhook
 from firmware_py.kinematics.rcmap import RollCentreMap
 from firmware_py.types import ControlMode, SupervisedInputs
@@ -60,11 +60,16 @@ def mirrored(sample: SupervisedInputs) -> SupervisedInputs:
 
 MIRROR = (1, 0, 3, 2)
 ADD_ON = {"add_crossover_hz_heave": 1.5, "add_crossover_hz_pitch": 2.0, "add_crossover_hz_roll": 2.0}
+# The wheel-hop guard on whatever the ratio (an unscheduled ground-hook), and scheduled.
+GROUNDHOOK_ALWAYS = {"groundhook_zeta": 0.5, "groundhook_fraction_onset": 0.0, "groundhook_fraction_full": 0.0}
+GROUNDHOOK_SCHEDULED = {"groundhook_zeta": 0.5}
+NO_WHEEL_HOP_GUARD = {"groundhook_zeta": 0.0}
 
 
 # ---------------------------------------------------------------------------------- the law
 @settings(max_examples=15, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from([None, {"saturation_aware": True}, {"add_crossover_hz_heave": 0.0}]))
+@given(st.integers(0, 2**32 - 1), st.sampled_from([None, {"saturation_aware": True}, {"add_crossover_hz_heave": 0.0},
+                                                   GROUNDHOOK_ALWAYS, {**GROUNDHOOK_ALWAYS, "saturation_aware": True}]))
 def test_dissipative_and_within_bounds(seed, comfort):
     law = make_law(comfort)
     c_min, c_max = law.damper.c_min_wheel, law.damper.c_max_wheel
@@ -81,9 +86,9 @@ def test_dissipative_and_within_bounds(seed, comfort):
 
 
 @settings(max_examples=10, deadline=None)
-@given(st.integers(0, 2**32 - 1))
-def test_left_right_mirror_symmetric(seed):
-    law, twin = make_law(ADD_ON), make_law(ADD_ON)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([{}, GROUNDHOOK_ALWAYS]))
+def test_left_right_mirror_symmetric(seed, guard):
+    law, twin = make_law({**ADD_ON, **guard}), make_law({**ADD_ON, **guard})
     for sample in random_sequence(seed, 60, 0.08):
         out = law.step(sample, COMFORT).copy()
         mir = twin.step(mirrored(sample), COMFORT)
@@ -96,8 +101,9 @@ def test_left_right_mirror_symmetric(seed):
         assert mir.roll_demand_Nm == pytest.approx(-out.roll_demand_Nm, abs=1e-8 * scale)
 
 
-def test_deterministic_and_reset_reproduces():
-    law_a, law_b = make_law(ADD_ON), make_law(ADD_ON)
+@pytest.mark.parametrize("guard", [{}, GROUNDHOOK_SCHEDULED])
+def test_deterministic_and_reset_reproduces(guard):
+    law_a, law_b = make_law({**ADD_ON, **guard}), make_law({**ADD_ON, **guard})
     first = [law_a.step(s, COMFORT).copy() for s in random_sequence(3, 60, 0.08)]
     second = [law_b.step(s, COMFORT).copy() for s in random_sequence(3, 60, 0.08)]
     law_a.reset()
@@ -189,7 +195,7 @@ def test_end_stop_guard_firms_as_the_stroke_runs_out():
 
 def test_end_stop_guard_in_the_law_raises_the_damping():
     """A strut racing into its bump stop gets a firm damper even where the comfort demand is soft."""
-    guarded, free_run = make_law(), make_law({"end_stop_zone_m": 0.0})
+    guarded, free_run = make_law(NO_WHEEL_HOP_GUARD), make_law({**NO_WHEEL_HOP_GUARD, "end_stop_zone_m": 0.0})
     out_g = out_f = None
     for k in range(12):
         d = 0.05 + 0.006 * k      # 0.6 m/s of compression, ending 4 mm before the 120 mm stop
@@ -229,6 +235,77 @@ def test_lift_off_guard_in_the_law_is_ground_hook():
                 assert out.coefficient_wheel[j] == pytest.approx(c_min)
                 seen["soft"] += 1
     assert seen["firm"] > 0 and seen["soft"] > 0
+
+
+def test_wheel_hop_weight_schedule():
+    fast = 0.1 ** 2                            # strut r.m.s. 0.1 m/s: above the speed gate
+    assert wheel_hop_weight(0.3 * fast, fast, 0.55, 0.7, 0.04) == 0.0
+    assert 0.0 < wheel_hop_weight(0.6 * fast, fast, 0.55, 0.7, 0.04) < 1.0
+    assert wheel_hop_weight(0.8 * fast, fast, 0.55, 0.7, 0.04) == 1.0
+    weights = [wheel_hop_weight(f * fast, fast, 0.55, 0.7, 0.04) for f in np.linspace(0.0, 1.0, 41)]
+    assert all(b >= a for a, b in zip(weights, weights[1:]))               # monotone in the share
+    slow = 0.015 ** 2                          # sensor noise on a flat road: broadband but slow
+    assert wheel_hop_weight(0.97 * slow, slow, 0.55, 0.7, 0.04) == 0.0
+    gated = [wheel_hop_weight(0.9 * r * r, r * r, 0.55, 0.7, 0.04) for r in np.linspace(0.0, 0.05, 26)]
+    assert all(b >= a for a, b in zip(gated, gated[1:])) and gated[-1] == 1.0  # monotone in the speed
+    assert wheel_hop_weight(0.0, fast, 0.55, 0.55, 0.04) == 1.0            # full <= onset: always on
+    assert wheel_hop_weight(0.0, 0.0, 0.55, 0.7, 0.0) == 0.0               # no motion at all: off
+
+
+def wheel_hop_sequence(n, amplitude_m=0.002, frequency_hz=9.0):
+    """The wheels hopping in phase at 9 Hz under a still body (the IMU reads gravity only)."""
+    for k in range(n):
+        d = amplitude_m * math.sin(2.0 * math.pi * frequency_hz * k * 0.01)
+        yield inputs((d, d, d, d), t=k * 0.01)
+
+
+def body_motion_sequence(n, amplitude_m=0.01, frequency_hz=1.2):
+    """Body heave at 1.2 Hz on its springs: the struts move with the body (wheels still), the
+    IMU sees the body's acceleration."""
+    w = 2.0 * math.pi * frequency_hz
+    for k in range(n):
+        t = k * 0.01
+        d = amplitude_m * math.sin(w * t)
+        yield inputs((d, d, d, d), accel=(0.0, 0.0, G + amplitude_m * w * w * math.sin(w * t)), t=t)
+
+
+def test_wheel_hop_guard_engages_at_wheel_hop_and_adds_ground_hook():
+    """Wheels hopping under a still body: the guard's weight reaches 1 on every corner, and the
+    corner force moves by the ground-hook term towards opposing the wheel (within the bounds)."""
+    guarded, plain = make_law(GROUNDHOOK_SCHEDULED), make_law(NO_WHEEL_HOP_GUARD)
+    c_min, c_max, v_eps = guarded.realiser.c_min, guarded.realiser.c_max, guarded.realiser.v_eps
+    gain = guarded.comfort.groundhook_gain
+    differed = 0
+    for k, sample in enumerate(wheel_hop_sequence(400)):
+        out = guarded.step(sample, COMFORT)
+        ref = plain.step(sample, COMFORT)
+        if k < 300:
+            continue
+        comfort = guarded.comfort
+        assert comfort.wheel_hop == [1.0] * 4
+        for j in range(4):
+            v = out.v_rel_m_per_s[j]
+            if abs(v) < v_eps:
+                continue
+            assert c_min - 1e-9 <= out.coefficient_wheel[j] <= c_max + 1e-9
+            wanted = ref.force_demand_N[j] + gain[j] * comfort.wheel_velocity[j]
+            lo, hi = comfort.force_lo[j], comfort.force_hi[j]
+            assert out.force_demand_N[j] == pytest.approx(min(max(wanted, lo), hi), rel=1e-9, abs=1e-6)
+            differed += out.coefficient_wheel[j] != ref.coefficient_wheel[j]
+    assert differed > 0
+
+
+def test_wheel_hop_guard_stays_off_while_the_body_moves():
+    """Body motion on its springs (the wheel-to-body ratio is small): the guard's weight stays 0
+    and the commands are bit-identical to the law without the guard."""
+    guarded, plain = make_law(GROUNDHOOK_SCHEDULED), make_law(NO_WHEEL_HOP_GUARD)
+    for k, sample in enumerate(body_motion_sequence(400)):
+        out = guarded.step(sample, COMFORT)
+        ref = plain.step(sample, COMFORT)
+        if k >= 50:
+            assert guarded.comfort.wheel_hop == [0.0] * 4
+            assert out.currents_A == ref.currents_A
+            assert out.force_demand_N == ref.force_demand_N
 
 
 def test_force_bounds_are_the_damper_range_and_blend_to_zero():

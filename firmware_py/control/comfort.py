@@ -27,6 +27,12 @@ Per cycle (``ComfortLaw.step``; the estimators have already run for this sample)
      the unloading −ΔF / F_static goes from ``lift_off_onset`` to ``lift_off_full`` the corner
      goes to ground-hook two-state damping (firm where the damper opposes the wheel velocity,
      ż1 v < 0, soft where it would push the wheel along).
+   * wheel hop (``groundhook_zeta`` > 0): while the strut moves mostly in the wheel-hop band
+     (``wheel_hop_weight``: the share of v_rel's mean square above ``groundhook_highpass_hz``,
+     gated on v_rel's r.m.s. so that broadband sensor noise on a flat road does not count), the
+     corner's force gets the ground-hook term + w ζ_g C_w ż1 (C_w = 2 √((k + k_t) m_w), ż1 the
+     estimated wheel velocity): the skyhook modes' optional ground-hook, here only where the
+     body has little to gain from the corner; the force bounds still apply, so it stays passive.
 6. Allocation: the four conditions (heave, pitch, roll, warp zero), then each corner's force
    bounded by what its damper can deliver at the current v_rel and bounds (``force_bounds``).
    With ``saturation_aware`` a clipped corner's residual is re-allocated over the others with
@@ -40,7 +46,7 @@ Per cycle (``ComfortLaw.step``; the estimators have already run for this sample)
    limit.
 
 The skyhook modes' options ``controller.groundhook_zeta`` and ``coefficient_filter_hz`` do not
-apply here (the lift-off guard is this mode's road-holding term). Pure functions over the law's
+apply here (the lift-off and wheel-hop guards are this mode's road-holding terms). Pure functions over the law's
 typed state: no I/O, no clocks, deterministic.
 """
 from __future__ import annotations
@@ -110,6 +116,22 @@ def lift_off_weight(dynamic_load_N: float, static_load_N: float, onset: float, f
     return smoothstep((-dynamic_load_N / static_load_N - onset) / (full - onset))
 
 
+def wheel_hop_weight(band_mean_square: float, mean_square: float, onset: float, full: float,
+                     min_speed_m_per_s: float) -> float:
+    """0 ... 1: the share ``band_mean_square / mean_square`` of the strut velocity in the
+    wheel-hop band going from ``onset`` to ``full``, times a gate rising from 0 at half of
+    ``min_speed_m_per_s`` (r.m.s.) to 1 at it; ``full <= onset``: always 1 (unscheduled)."""
+    if full <= onset:
+        return 1.0
+    if mean_square <= 0.0:
+        return 0.0
+    gate = 1.0 if min_speed_m_per_s <= 0.0 else smoothstep(2.0 * math.sqrt(mean_square) / min_speed_m_per_s - 1.0)
+    if gate == 0.0:
+        return 0.0
+    share = band_mean_square / mean_square
+    return gate * smoothstep((share - onset) / (full - onset))
+
+
 def force_bounds(v_rel: float, c_lo: float, c_hi: float, inv_v_eps: float) -> tuple[float, float]:
     """Forces on the body a damper between c_lo and c_hi can deliver at ``v_rel`` (extension +):
     F = −c v. Within ``1 / inv_v_eps`` of v_rel = 0 the upper coefficient is blended down to
@@ -158,6 +180,19 @@ class ComfortLaw:
         self.wheel_mass = (veh.mass_wheel_front_kg, veh.mass_wheel_front_kg, veh.mass_wheel_rear_kg,
                            veh.mass_wheel_rear_kg)
         g = veh.gravity_m_per_s2
+        kw = susp.tire_stiffness_N_per_m
+        self.groundhook_gain = tuple(cc.groundhook_zeta * skyhook.critical_wheel(k, kw, m) for k, m in (
+            (susp.spring_rate_wheel_front_N_per_m, veh.mass_wheel_front_kg),
+            (susp.spring_rate_wheel_front_N_per_m, veh.mass_wheel_front_kg),
+            (susp.spring_rate_wheel_rear_N_per_m, veh.mass_wheel_rear_kg),
+            (susp.spring_rate_wheel_rear_N_per_m, veh.mass_wheel_rear_kg)))
+        self.groundhook = cc.groundhook_zeta > 0.0
+        # Mean squares by a one-pole average (never negative, unlike a bilinear low-pass primed on
+        # a ramp): m += k (x² − m), k = 1 − exp(−2π f T).
+        self.envelope_gain = 1.0 - math.exp(-2.0 * math.pi * cc.groundhook_envelope_hz * period)
+        self.hop_band = tuple(FirstOrderFilter.high_pass(cc.groundhook_highpass_hz, period) for _ in range(4))
+        self.band_mean_square = [0.0] * 4
+        self.strut_mean_square = [0.0] * 4
         self.static_load_N = tuple((self.corner_mass[j] + self.wheel_mass[j]) * g for j in range(4))
         geometry = config.geometry
         if geometry is not None:
@@ -175,6 +210,7 @@ class ComfortLaw:
         self.wheel_velocity = [0.0] * 4            # estimated ż1 per corner (m/s, up +)
         self.end_stop = [0.0] * 4                  # guard weights of the last cycle (diagnostics)
         self.lift_off = [0.0] * 4
+        self.wheel_hop = [0.0] * 4
         self.primed = False
 
     def reset(self) -> None:
@@ -232,6 +268,19 @@ class ComfortLaw:
                                      p.end_stop_zone_m, p.end_stop_horizon_s)
             lift = lift_off_weight(dyn[j], self.static_load_N[j], p.lift_off_onset, p.lift_off_full)
             self.end_stop[j], self.lift_off[j] = stop, lift
+            if self.groundhook:
+                v = v_rel[j]
+                k = self.envelope_gain
+                band_ms, strut_ms = self.band_mean_square, self.strut_mean_square
+                if primed:
+                    hp = self.hop_band[j].update(v)
+                    band_ms[j] += k * (hp * hp - band_ms[j])
+                    strut_ms[j] += k * (v * v - strut_ms[j])
+                else:                                # no history: count nothing as wheel hop
+                    self.hop_band[j].restart(v)
+                    band_ms[j], strut_ms[j] = 0.0, v * v
+                self.wheel_hop[j] = wheel_hop_weight(band_ms[j], strut_ms[j], p.groundhook_fraction_onset,
+                                                     p.groundhook_fraction_full, p.groundhook_min_speed_m_per_s)
             lo, hi = c_min, realiser.coefficient_cap(v_rel[j])
             if lift > 0.0:
                 if wheel_v * v_rel[j] < 0.0:
@@ -264,6 +313,12 @@ class ComfortLaw:
                 f = forces[j]
                 forces[j] = f_lo[j] if f < f_lo[j] else f_hi[j] if f > f_hi[j] else f
         out.allocation_condition = allocator.condition
+        if self.groundhook:
+            gain, hop, wheel = self.groundhook_gain, self.wheel_hop, self.wheel_velocity
+            for j in range(4):
+                if hop[j] > 0.0:
+                    f = forces[j] + hop[j] * gain[j] * wheel[j]
+                    forces[j] = f_lo[j] if f < f_lo[j] else f_hi[j] if f > f_hi[j] else f
 
         ratio = lk.motion_ratio
         coefficient, currents = out.coefficient_wheel, out.currents_A
