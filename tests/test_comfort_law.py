@@ -270,8 +270,9 @@ def body_motion_sequence(n, amplitude_m=0.01, frequency_hz=1.2):
 
 
 def test_wheel_hop_guard_engages_at_wheel_hop_and_adds_ground_hook():
-    """Wheels hopping under a still body: the guard's weight reaches 1 on every corner, and the
-    corner force moves by the ground-hook term towards opposing the wheel (within the bounds)."""
+    """Wheels hopping under a still body: the guard engages on every corner (at 9 Hz about 0.76 of
+    the strut velocity's mean square is above the 5 Hz high-pass: most of the way from onset to
+    full), and the corner force moves by the weighted ground-hook term (within the bounds)."""
     guarded, plain = make_law(GROUNDHOOK_SCHEDULED), make_law(NO_WHEEL_HOP_GUARD)
     c_min, c_max, v_eps = guarded.realiser.c_min, guarded.realiser.c_max, guarded.realiser.v_eps
     gain = guarded.comfort.groundhook_gain
@@ -282,13 +283,15 @@ def test_wheel_hop_guard_engages_at_wheel_hop_and_adds_ground_hook():
         if k < 300:
             continue
         comfort = guarded.comfort
-        assert comfort.wheel_hop == [1.0] * 4
+        assert all(w > 0.5 for w in comfort.wheel_hop)
+        assert comfort.wheel_hop[1] == comfort.wheel_hop[0]                   # the same on either side
+        assert comfort.wheel_hop[3] == comfort.wheel_hop[2]
         for j in range(4):
             v = out.v_rel_m_per_s[j]
             if abs(v) < v_eps:
                 continue
             assert c_min - 1e-9 <= out.coefficient_wheel[j] <= c_max + 1e-9
-            wanted = ref.force_demand_N[j] + gain[j] * comfort.wheel_velocity[j]
+            wanted = ref.force_demand_N[j] + comfort.wheel_hop[j] * gain[j] * comfort.wheel_velocity[j]
             lo, hi = comfort.force_lo[j], comfort.force_hi[j]
             assert out.force_demand_N[j] == pytest.approx(min(max(wanted, lo), hi), rel=1e-9, abs=1e-6)
             differed += out.coefficient_wheel[j] != ref.coefficient_wheel[j]
