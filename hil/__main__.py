@@ -92,6 +92,16 @@ def _run_parser(sub) -> None:
     p.add_argument("--out", required=True, type=Path, help="output directory")
 
 
+def _case_list(text: str) -> list[str]:
+    from hil.compare import CASE_BY_KEY  # noqa: PLC0415
+    keys = [k.strip() for k in text.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in CASE_BY_KEY]
+    if unknown or not keys:
+        named = ", ".join(unknown) if unknown else repr(text)
+        raise argparse.ArgumentTypeError(f"unknown case {named}: one of {', '.join(CASE_BY_KEY)}")
+    return keys
+
+
 def _compare_parser(sub) -> None:
     p = sub.add_parser("compare", help="the reference's 12 cases, every controller, vs [T] tables 5-11")
     p.add_argument("--out", required=True, type=Path, help="output directory")
@@ -101,6 +111,13 @@ def _compare_parser(sub) -> None:
                         "none: no sweep)")
     p.add_argument("--no-robustness", action="store_true",
                    help="skip the robustness column (every controller again on the mismatch vehicle)")
+    p.add_argument("--bound", action="store_true",
+                   help="add the clairvoyant bound of every case (hil bound; needs casadi, minutes per case) "
+                        "and the gap every controller closes")
+    p.add_argument("--duration", type=float, default=None,
+                   help="seconds on the track for every run (default: each track's full length)")
+    p.add_argument("--cases", type=_case_list, default=None, metavar="CASE,CASE,...",
+                   help="a subset of the cases, e.g. iso-rough@10,bump-sym@8 (default: all twelve)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: CPU count)")
     p.add_argument("--scheduler", default=None,
                    help="'local' (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler; the "
@@ -123,8 +140,8 @@ def _bound_parser(sub) -> None:
     p.add_argument("--speed-kmh", type=float, default=None, help="default: the track's speed")
     p.add_argument("--duration", type=float, default=None, help="seconds; default: the track's")
     p.add_argument("--seed", type=int, default=1, help="random seed of the track and the sensor noise (same seed, same run)")
-    p.add_argument("--window", type=float, default=None, help="receding-horizon window [s] (default 4)")
-    p.add_argument("--commit", type=float, default=None, help="part of each window kept [s] (default 3)")
+    p.add_argument("--window", type=float, default=None, help="receding-horizon window [s] (default 2)")
+    p.add_argument("--commit", type=float, default=None, help="part of each window kept [s] (default 1.5)")
     p.add_argument("--initial-current", type=float, default=None, help="solver start guess [A] (default mid-range)")
     p.add_argument("--settle", type=float, default=None, help="settling time excluded from the metrics [s]")
     p.add_argument("--vehicle", default="nominal", help="plant_sim vehicle preset or TOML (default nominal)")
@@ -264,6 +281,16 @@ def _dispatch(argv: list[str]) -> int:
             except argparse.ArgumentTypeError as exc:
                 print(f"error: --fixed-currents: {exc}", file=sys.stderr)
                 return 2
+        if args.bound:
+            try:
+                import casadi  # noqa: F401, PLC0415
+            except ModuleNotFoundError:
+                print("error: 'hil compare --bound' needs casadi: pip install 'susp-controller[sim]'", file=sys.stderr)
+                return 2
+            if not fixed:
+                print("error: --bound needs the fixed sweep (the gap is to the best fixed setting): "
+                      "drop --fixed-currents none", file=sys.stderr)
+                return 2
         from firmware_py.executor import SchedulerAddressError, check_scheduler  # noqa: PLC0415
         try:
             check_scheduler(args.scheduler)
@@ -272,7 +299,8 @@ def _dispatch(argv: list[str]) -> int:
             return 2
         result = run_comparison(config, args.out, quick=args.quick, jobs=args.jobs,
                                 seed=args.seed, fixed_currents=fixed,
-                                robustness=not args.no_robustness, scheduler=args.scheduler)
+                                robustness=not args.no_robustness, scheduler=args.scheduler,
+                                cases=args.cases, bound=args.bound, duration_s=args.duration)
         print((args.out / "compare.md").read_text("utf-8"))
         return 0 if result["complete"] else 1
     if args.verb == "demo":

@@ -17,8 +17,9 @@ Model (``BoundModel``), 28 states:
 * Damper, as built (``plant_sim.damper``): force along the strut F = c(v, s) v + F_f tanh(v / v_f),
   v the strut velocity (compression +). c(v, s) > 0 is the valve's steady force over velocity
   (bleed and blow-off per flow direction, so rebound and compression differ), tabulated from the
-  plant damper's own backbone over v and the pilot fraction s and interpolated by a cubic
-  B-spline; s = current_shape(I) is the plant's pilot shape of the delivered current. Since c > 0
+  plant damper's own flow law over v and the pilot fraction s and fitted per flow direction, soft
+  and firm, by a rational function of |v| with positive coefficients, linear in s between them;
+  s = current_shape(I) is the plant's pilot shape of the delivered current. Since c > 0
   the force only dissipates (F v >= 0): passivity holds by construction. The series compliance
   (0.5 ... 4 ms lag) is left out; the replay measures what that costs.
 * Valve response: the command u_k (held over control period k, as the controller's DAMPER_CMD)
@@ -29,23 +30,33 @@ Model (``BoundModel``), 28 states:
   and upward step (``hil.iso2631.analog_sections``); the 100 Hz band-limiting low-pass is left
   out (it is far above the body and wheel modes and would be the only stiff part).
 
-Cost (the mean over the drive, integrand at every 2 ms integration step):
+Discretisation: the linear part (bodies, wheels, valve response, Wk) exactly over each 2 ms step
+(matrix exponential), with the valve force and the command held over the step and the road linear
+between its samples; the force of a step is the damper law at the step's start state.
+
+Cost (the mean over the drive, integrand at every 2 ms integration node):
     J = mean(zdd^2 + (l_pitch thetadd)^2 + (l_roll phidd)^2 + a_wk,seat^2)
         + W_LIFT mean(sigma_tire^2) + W_STOP mean(sigma_stop^2)
 with l_pitch = half the wheelbase and l_roll = half the track (angular accelerations as the
 vertical accelerations they make at the wheels), sigma_tire the tire's tension (the linear tire
 pulling, i.e. lift-off, in metres of deflection) and sigma_stop the travel beyond a stop, both as
-slacks of soft constraints (a road on which every damper lifts a wheel stays feasible).
+slacks of soft constraints at every period's start (a road on which every damper lifts a wheel
+stays feasible).
 
 Constraints: the command in the drivers' current range [current_min_A, current_max_A]; the
 valve response, passivity and the cost's soft constraints as above.
 
-Optimiser: CasADi/IPOPT, direct multiple shooting (one node per control period, four classical
-RK4 steps of the plant's step or of period / 5 inside) over a receding horizon with full
-preview: windows of ``window_s`` of which the first ``commit_s`` are kept, the next window
-starting from the model's state there (the preview beyond the committed part is the overlap).
-The kept sequence is evaluated once more over the whole drive (``model_cost``), which is the
-cost reported.
+Optimiser: CasADi/IPOPT (MUMPS, exact Hessian), direct multiple shooting with a node at every
+integration step (``WindowSolver``): the states, the valve forces (lifted: the damper law is an
+equality constraint) and the commands are the variables, so the dynamics are linear constraints,
+the cost is quadratic and the only curvature is the damper law's, one 2 x 2 block per corner
+and step. Over the drive it is a receding horizon with full preview: windows of ``window_s`` of
+which the first ``commit_s`` are kept, the next window starting from the model's state there
+(the preview beyond the committed part is the overlap); every window is the same NLP with the
+start state, the previous command and the road as parameters, built once per vehicle and
+process. A window over a flat road from rest is skipped (the model does not move whatever the
+commands). The kept sequence is evaluated once more over the whole drive (``model_cost``), which
+is the cost reported, and checked for feasibility (currents in range, force x velocity >= 0).
 """
 from __future__ import annotations
 
@@ -67,11 +78,13 @@ W_LIFT = 1.0e5
 W_STOP = 1.0e5
 # Substeps of the integrator per control period (10 ms -> 2 ms, the plant's recorder rate).
 SUBSTEPS = 5
-DEFAULT_WINDOW_S = 4.0
-DEFAULT_COMMIT_S = 3.0
+DEFAULT_WINDOW_S = 2.0
+DEFAULT_COMMIT_S = 1.5
 BOUND_CONTROLLER = "bound"
 IPOPT_MAX_ITER = 300
 IPOPT_TOL = 1e-7
+# The optimiser's unit of the valve force (N): forces of order one, like the other variables.
+FORCE_SCALE_N = 1.0e3
 
 
 class BoundError(ValueError):
@@ -291,11 +304,59 @@ def road_samples(plant, n_intervals: int, model: BoundModel) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# CasADi functions
+# The discrete model and its CasADi functions
 # --------------------------------------------------------------------------------------------
+def _continuous(m: BoundModel):
+    """The model's linear part as xdot = Ac x + Bw (F, u, r), with its outputs
+    y = (zdd, phidd, thdd, seat, a_wk) = Cy x + Dy (F, u, r); the valve force F enters as an
+    input, which the damper law then closes."""
+    nwk = m.wk_A.shape[0]
+    nx = m.n_state
+    Ac = np.zeros((nx, nx))
+    Bw = np.zeros((nx, 16))          # inputs: force 4, command 4, road 8
+    iv = slice(N_MECH, N_MECH + N_VALVE)
+    iw = slice(N_MECH + N_VALVE, nx)
+    Ac[:N_MECH, :N_MECH] = m.A
+    Bw[:N_MECH, 0:4] = m.B_force
+    Bw[:N_MECH, 8:16] = m.B_road
+    # valve: current' = rate, rate' = wn^2 (u - current) - 2 wn rate
+    Ac[N_MECH:N_MECH + 4, N_MECH + 4:N_MECH + 8] = np.eye(4)
+    Ac[N_MECH + 4:N_MECH + 8, N_MECH:N_MECH + 4] = -m.wn ** 2 * np.eye(4)
+    Ac[N_MECH + 4:N_MECH + 8, N_MECH + 4:N_MECH + 8] = -2.0 * m.wn * np.eye(4)
+    Bw[N_MECH + 4:N_MECH + 8, 4:8] = m.wn ** 2 * np.eye(4)
+    # body accelerations (rows 7, 8, 9 of qddot: heave, roll, pitch) and the seat's
+    acc = np.zeros((3, nx + 16))
+    acc[:, :nx] = Ac[7:10]
+    acc[:, nx:] = Bw[7:10]
+    xs, ys = m.seat_xy
+    seat = acc[0] + ys * acc[1] - xs * acc[2]
+    Ac[iw, iw] = m.wk_A
+    Ac[iw, :] += np.outer(m.wk_B, seat[:nx])
+    Bw[iw, :] = np.outer(m.wk_B, seat[nx:])
+    out = np.zeros((5, nx + 16))
+    out[:3] = acc
+    out[3] = seat
+    out[4, iw] = m.wk_C
+    del iv
+    return Ac, Bw, out[:, :nx], out[:, nx:]
+
+
+def _discretise(Ac, Bw, h):
+    """Exact discretisation over one step h: force and command held (zero-order hold), the road
+    linear between its samples (first-order hold). x1 = Phi x0 + G0 w0 + G1 (r1 - r0) / h."""
+    from scipy.linalg import expm  # noqa: PLC0415
+    nx, nw = Bw.shape
+    M = np.zeros((nx + nw + 8, nx + nw + 8))
+    M[:nx, :nx] = Ac
+    M[:nx, nx:nx + nw] = Bw
+    M[nx + 8:nx + 16, nx + nw:] = np.eye(8)     # the road's rate drives the road inputs
+    E = expm(M * h)
+    return E[:nx, :nx], E[:nx, nx:nx + nw], E[:nx, nx + nw:]
+
+
 class _Functions:
-    """The model's symbolic pieces: one control period (RK4 substeps, its cost and its soft
-    constraint values at the period's start), and the same period with its recorded signals."""
+    """The model's symbolic pieces (CasADi SX): the damper law, one integration step of the
+    discrete model, and that step accumulated over a drive (``simulate``)."""
 
     def __init__(self, model: BoundModel):
         import casadi as ca  # noqa: PLC0415
@@ -303,12 +364,12 @@ class _Functions:
         m = model
         self.model = m
         nx = m.n_state
-        x = ca.SX.sym("x", nx)
-        ucmd = ca.SX.sym("u", 4)
-        r = ca.SX.sym("r", 8)
-        mech, valve, wk = x[:N_MECH], x[N_MECH:N_MECH + N_VALVE], x[N_MECH + N_VALVE:]
-        current, rate = valve[:4], valve[4:]
-        v = ca.mtimes(_sparse(ca, m.C_vel), mech)
+        Ac, Bw, Cy, Dy = _continuous(m)
+        Phi, G0, G1 = _discretise(Ac, Bw, m.h)
+        self.Phi, self.G0, self.G1, self.Cy, self.Dy = Phi, G0, G1, Cy, Dy
+        # The damper law: F = c(v, s) v + F_f tanh(v / v_f), c > 0 (passive by construction).
+        v = ca.SX.sym("v", 4)
+        current = ca.SX.sym("i", 4)
         s = (1.0 - ca.exp(-(current - m.current_min) / m.current_sat)) / (
             1.0 - math.exp(-(m.current_max - m.current_min) / m.current_sat))
         a = ca.sqrt(v * v + ABS_SMOOTHING_M_PER_S ** 2)
@@ -322,44 +383,33 @@ class _Functions:
         soft, firm = ratio(0), ratio(1)
         coeff = soft + s * (firm - soft)
         force = coeff * v + m.friction_N * ca.tanh(v / m.friction_v)
-        mech_dot = ca.mtimes(_sparse(ca, m.A), mech) + ca.mtimes(_sparse(ca, m.B_force), force) + ca.mtimes(_sparse(ca, m.B_road), r)
-        zdd, phidd, thdd = mech_dot[7], mech_dot[8], mech_dot[9]
-        xs, ys = m.seat_xy
-        seat = zdd + ys * phidd - xs * thdd
-        wk_dot = ca.mtimes(_sparse(ca, m.wk_A), wk) + ca.DM(m.wk_B) * seat
-        a_wk = ca.dot(ca.DM(m.wk_C), wk)
-        valve_dot = ca.vertcat(rate, m.wn * m.wn * (ucmd - current) - 2.0 * m.wn * rate)
-        xdot = ca.vertcat(mech_dot, valve_dot, wk_dot)
-        comfort = zdd ** 2 + (m.l_pitch * thdd) ** 2 + (m.l_roll * phidd) ** 2 + a_wk ** 2
-        f = ca.Function("f", [x, ucmd, r], [xdot, comfort, force, v, ca.vertcat(zdd, phidd, thdd, seat, a_wk)])
-        self.f = f
-        # One control period: the command of the previous period acts until the dead time has
-        # passed, then this period's.
-        x0 = ca.SX.sym("x0", nx)
-        u_prev = ca.SX.sym("u_prev", 4)
-        u_now = ca.SX.sym("u_now", 4)
-        R = ca.SX.sym("R", 8, 2 * m.substeps + 1)
-        h = m.h
-        xk = x0
-        cost = 0
-        signals = []
-        for j in range(m.substeps):
-            u = u_prev if j < m.dead_substeps else u_now
-            r0, r1, r2 = R[:, 2 * j], R[:, 2 * j + 1], R[:, 2 * j + 2]
-            k1, l1, fo, vo, ac = f(xk, u, r0)
-            signals.append(ca.vertcat(ac, fo, vo))
-            k2 = f(xk + 0.5 * h * k1, u, r1)[0]
-            k3 = f(xk + 0.5 * h * k2, u, r1)[0]
-            k4 = f(xk + h * k3, u, r2)[0]
-            cost += h * l1
-            xk = xk + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        mech0 = x0[:N_MECH]
-        tire = ca.mtimes(_sparse(ca, m.C_tire), mech0) + ca.mtimes(_sparse(ca, m.D_tire), R[:, 0]) + ca.DM(m.tire_static_m)
-        travel = ca.mtimes(_sparse(ca, m.C_travel), mech0)
-        self.period = ca.Function("period", [x0, u_prev, u_now, R], [xk, cost, tire, travel])
-        # Recorded signals per substep (columns): zdd, phidd, thdd, seat, a_wk, force 4, velocity 4.
-        self.period_signals = ca.Function("period_signals", [x0, u_prev, u_now, R],
-                                          [xk, cost, tire, travel, ca.horzcat(*signals)])
+        self.damper = ca.Function("damper", [v, current], [force])
+        # One step: the force from the state at the step's start (held over the step).
+        x = ca.SX.sym("x", nx)
+        u = ca.SX.sym("u", 4)
+        r0 = ca.SX.sym("r0", 8)
+        r1 = ca.SX.sym("r1", 8)
+        vel = ca.mtimes(ca.DM(m.C_vel), x[:N_MECH])
+        f_step = self.damper(vel, x[N_MECH:N_MECH + 4])
+        w = ca.vertcat(f_step, u, r0)
+        x_next = ca.mtimes(ca.DM(Phi), x) + ca.mtimes(ca.DM(G0), w) + ca.mtimes(ca.DM(G1), (r1 - r0) / m.h)
+        y = ca.mtimes(ca.DM(Cy), x) + ca.mtimes(ca.DM(Dy), w)
+        comfort = y[0] ** 2 + (m.l_pitch * y[2]) ** 2 + (m.l_roll * y[1]) ** 2 + y[4] ** 2
+        self.step = ca.Function("step", [x, u, r0, r1], [x_next, ca.vertcat(y, f_step, vel, comfort)])
+        self._sims = {}
+
+    def simulate(self, x_init, u_steps, road_nodes):
+        """The model from x_init over len(u_steps) steps (u_steps: (N, 4) the command acting over
+        each step, road_nodes: (N + 1, 8)); returns the states (N + 1, nx) and per step
+        (N, 14) the outputs: zdd, phidd, thdd, seat, a_wk, force 4, velocity 4, comfort."""
+        n = u_steps.shape[0]
+        sim = self._sims.get(n)
+        if sim is None:
+            sim = self._sims[n] = self.step.mapaccum(n)
+        xs, sig = sim(self.ca.DM(x_init), self.ca.DM(u_steps.T), self.ca.DM(road_nodes[:-1].T),
+                      self.ca.DM(road_nodes[1:].T))
+        states = np.hstack([np.asarray(x_init, float).reshape(-1, 1), np.asarray(xs)]).T
+        return states, np.asarray(sig).T
 
     @staticmethod
     def _rational_sx(log_coeffs, a):
@@ -372,26 +422,38 @@ class _Functions:
     def violations(self, tire, travel):
         """Soft-constraint slacks that a state needs: tire tension, travel beyond a stop (m)."""
         m = self.model
-        tire = np.asarray(tire).ravel()
-        travel = np.asarray(travel).ravel()
+        tire = np.asarray(tire)
+        travel = np.asarray(travel)
         return (np.maximum(0.0, -tire),
                 np.maximum(0.0, np.maximum(travel - m.travel_bump_m, m.travel_rebound_m - travel)))
 
+    def tire_and_travel(self, mech, road):
+        """Tire deflection (m, positive = compressed) and wheel travel at states ``mech`` (n, 14)
+        over road samples ``road`` (n, 8)."""
+        m = self.model
+        return (mech @ m.C_tire.T + road @ m.D_tire.T + m.tire_static_m, mech @ m.C_travel.T)
+
 
 def _sparse(ca, matrix):
-    """A constant matrix with its finite-difference noise (entries below 1e-9 of the largest)
-    dropped, as a sparse DM: the symbolic products then skip the structural zeros."""
-    a = np.array(matrix, float, ndmin=2)
-    if a.shape[0] == 1 and np.ndim(matrix) == 1:
-        a = a.T
-    a[np.abs(a) < 1e-9 * max(np.abs(a).max(), 1e-300)] = 0.0
-    return ca.sparsify(ca.DM(a))
+    """A constant matrix as a sparse DM (its exact zeros structural): the symbolic products then
+    skip them."""
+    return ca.sparsify(ca.DM(np.atleast_2d(np.asarray(matrix, float))))
 
 
-def _road_block(road: np.ndarray, k: int, substeps: int) -> np.ndarray:
-    """The road samples of control period k: (8, 2 substeps + 1)."""
-    a = 2 * substeps * k
-    return road[a:a + 2 * substeps + 1].T
+def step_commands(model: BoundModel, commands: np.ndarray, u_before) -> np.ndarray:
+    """The command acting over every integration step: period k's command from the dead time
+    into period k on, the command before (``u_before``) until then."""
+    n = commands.shape[0]
+    d = model.dead_substeps
+    idx = np.arange(n * model.substeps) - d
+    full = np.vstack([np.asarray(u_before, float).reshape(1, 4), commands])
+    return full[np.floor_divide(idx, model.substeps) + 1]
+
+
+def _road_nodes(road: np.ndarray, k0: int, n: int, substeps: int) -> np.ndarray:
+    """The road at the integration nodes of periods k0 .. k0 + n - 1 and the end: (n substeps + 1, 8)."""
+    a = 2 * substeps * k0
+    return road[a:a + 2 * substeps * n + 1:2]
 
 
 @dataclass
@@ -410,148 +472,203 @@ class Evaluation:
 def model_cost(fun: _Functions, road: np.ndarray, commands: np.ndarray, u_before=None,
                x_init=None) -> Evaluation:
     """The cost of ``commands`` ((n, 4), A, period k's command) on the model, from rest (or
-    ``x_init``); ``u_before`` is the command acting before the first (default: the first)."""
+    ``x_init``); ``u_before`` is the command acting before the first (default: the first).
+    The soft constraints count at every period's start but the first (as the optimiser)."""
     m = fun.model
     commands = np.asarray(commands, float)
     n = commands.shape[0]
-    nx = m.n_state
-    x = np.zeros(nx) if x_init is None else np.asarray(x_init, float).copy()
+    x = np.zeros(m.n_state) if x_init is None else np.asarray(x_init, float).copy()
     if x_init is None:
         x[N_MECH:N_MECH + 4] = commands[0] if u_before is None else u_before
     u_prev = commands[0] if u_before is None else np.asarray(u_before, float)
-    states = [x]
-    accel, force, vel = [], [], []
-    comfort = lift = stop = 0.0
-    for k in range(n):
-        R = _road_block(road, k, m.substeps)
-        xn, c, tire, travel, sig = fun.period_signals(x, u_prev, commands[k], R)
-        sig = np.asarray(sig)
-        accel.append(sig[:5].T)
-        force.append(sig[5:9].T)
-        vel.append(sig[9:13].T)
-        comfort += float(c)
-        st, ss = fun.violations(tire, travel)
-        lift += float(np.sum(st ** 2))
-        stop += float(np.sum(ss ** 2))
-        x = np.asarray(xn).ravel()
-        states.append(x)
-        u_prev = commands[k]
-    T = n * m.period_s
-    comfort /= T
-    lift *= W_LIFT / n
-    stop *= W_STOP / n
-    return Evaluation(comfort + lift + stop, comfort, lift, stop, np.array(states), np.vstack(accel),
-                      np.vstack(force), np.vstack(vel))
+    nodes = _road_nodes(road, 0, n, m.substeps)
+    states, sig = fun.simulate(x, step_commands(m, commands, u_prev), nodes)
+    period_states = states[::m.substeps]
+    tire, travel = fun.tire_and_travel(period_states[1:n, :N_MECH], nodes[m.substeps:n * m.substeps:m.substeps])
+    st, ss = fun.violations(tire, travel)
+    comfort = float(np.sum(sig[:, 13])) * m.h / (n * m.period_s)
+    lift = W_LIFT / n * float(np.sum(st ** 2))
+    stop = W_STOP / n * float(np.sum(ss ** 2))
+    return Evaluation(comfort + lift + stop, comfort, lift, stop, period_states, sig[:, :5],
+                      sig[:, 5:9], sig[:, 9:13])
 
 
 @dataclass
 class WindowResult:
     commands: np.ndarray
-    states: np.ndarray
+    states: np.ndarray       # (n + 1, nx) at the period boundaries
     status: str
     iterations: int
     objective: float
 
 
-def solve_window(fun: _Functions, road: np.ndarray, k0: int, n: int, x_init: np.ndarray,
-                 u_before: np.ndarray, guess_u: np.ndarray, guess_x: np.ndarray | None = None,
-                 total_intervals: int | None = None) -> WindowResult:
-    """Multiple shooting over control periods k0 .. k0 + n - 1 from state x_init, the command
-    u_before acting before k0 (fixed). The cost is normalised as in ``model_cost`` over
-    ``total_intervals`` periods (default n)."""
-    ca = fun.ca
+class WindowSolver:
+    """The NLP of one receding-horizon window of n control periods, built once and solved for any
+    start state, previous command and road (its parameters).
+
+    Variables: the state at every integration node, the valve force at every step, the commands,
+    and the soft constraints' slacks at every period's start but the first. The dynamics are the
+    exact discretisation of the linear part (equality constraints, linear), the damper law
+    F = c(v, s) v + friction is the only non-linear constraint (elementwise, in each corner's
+    strut velocity and current), and the cost is quadratic: the Hessian of the Lagrangian is
+    block-diagonal with one 2 x 2 block per corner and step, and IPOPT's Newton steps are exact
+    and cheap."""
+
+    def __init__(self, fun: _Functions, n: int):
+        ca = fun.ca
+        m = fun.model
+        self.fun, self.n = fun, n
+        nx, ns = m.n_state, m.substeps
+        N = n * ns
+        self.N = N
+        T = n * m.period_s        # the window's mean: the same scale whatever the drive's length
+        X = ca.SX.sym("X", nx, N + 1)
+        F = ca.SX.sym("F", 4, N)
+        U = ca.SX.sym("U", 4, n)
+        nslack = n - 1
+        St = ca.SX.sym("St", 4, nslack)
+        Ss = ca.SX.sym("Ss", 4, nslack)
+        x_init = ca.SX.sym("x_init", nx)
+        u_before = ca.SX.sym("u_before", 4)
+        R = ca.SX.sym("R", 8, N + 1)
+        # command over every step (the dead time delays each period's command)
+        full = ca.horzcat(u_before, U)
+        idx = np.floor_divide(np.arange(N) - m.dead_substeps, ns) + 1
+        Usteps = ca.horzcat(*[full[:, int(i)] for i in idx])
+        W = ca.vertcat(FORCE_SCALE_N * F, Usteps, R[:, :N])
+        Xn = (ca.mtimes(_sparse(ca, fun.Phi), X[:, :N]) + ca.mtimes(_sparse(ca, fun.G0), W)
+              + ca.mtimes(_sparse(ca, fun.G1), (R[:, 1:] - R[:, :N]) / m.h))
+        g_dyn = ca.vec(X[:, 1:] - Xn)
+        vel = ca.mtimes(_sparse(ca, m.C_vel), X[:N_MECH, :N])
+        cur = X[N_MECH:N_MECH + 4, :N]
+        g_force = ca.vec(F - fun.damper.map(N)(vel, cur) / FORCE_SCALE_N)
+        g_init = X[:, 0] - x_init
+        Y = ca.mtimes(_sparse(ca, fun.Cy), X[:, :N]) + ca.mtimes(_sparse(ca, fun.Dy), W)
+        comfort = (ca.sumsqr(Y[0, :]) + m.l_pitch ** 2 * ca.sumsqr(Y[2, :]) + m.l_roll ** 2 * ca.sumsqr(Y[1, :])
+                   + ca.sumsqr(Y[4, :]))
+        objective = comfort * m.h / T + W_LIFT / n * ca.sumsqr(St) + W_STOP / n * ca.sumsqr(Ss)
+        g_list = [g_init, g_dyn, g_force]
+        lbg = [np.zeros(nx), np.zeros(nx * N), np.zeros(4 * N)]
+        ubg = [np.zeros(nx), np.zeros(nx * N), np.zeros(4 * N)]
+        if nslack > 0:
+            cols = [k * ns for k in range(1, n)]
+            mech = X[:N_MECH, cols]
+            tire = ca.mtimes(_sparse(ca, m.C_tire), mech) + ca.mtimes(_sparse(ca, m.D_tire), R[:, cols]) + ca.repmat(ca.DM(m.tire_static_m), 1, nslack)
+            travel = ca.mtimes(_sparse(ca, m.C_travel), mech)
+            bump = ca.repmat(ca.DM(m.travel_bump_m), 1, nslack)
+            reb = ca.repmat(ca.DM(m.travel_rebound_m), 1, nslack)
+            g_list += [ca.vec(tire + St), ca.vec(travel - bump - Ss), ca.vec(reb - travel - Ss)]
+            lbg += [np.zeros(4 * nslack), np.full(4 * nslack, -np.inf), np.full(4 * nslack, -np.inf)]
+            ubg += [np.full(4 * nslack, np.inf), np.zeros(4 * nslack), np.zeros(4 * nslack)]
+        w = ca.vertcat(ca.vec(X), ca.vec(F), ca.vec(U), ca.vec(St), ca.vec(Ss))
+        p = ca.vertcat(x_init, u_before, ca.vec(R))
+        self._sizes = (nx * (N + 1), 4 * N, 4 * n, 4 * nslack)
+        lbw = np.concatenate([np.full(nx * (N + 1) + 4 * N, -np.inf), np.full(4 * n, m.current_min),
+                              np.zeros(8 * nslack)])
+        ubw = np.concatenate([np.full(nx * (N + 1) + 4 * N, np.inf), np.full(4 * n, m.current_max),
+                              np.full(8 * nslack, np.inf)])
+        self._bounds = {"lbx": lbw, "ubx": ubw, "lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg)}
+        self.solver = ca.nlpsol("bound_window", "ipopt", {"x": w, "f": objective, "g": ca.vertcat(*g_list), "p": p},
+                                {"print_time": False,
+                                 "ipopt": {"print_level": 0, "sb": "yes", "max_iter": IPOPT_MAX_ITER,
+                                           "tol": IPOPT_TOL, "acceptable_iter": 0, "linear_solver": "mumps",
+                                           "mu_strategy": "adaptive"}})
+
+    def solve(self, road: np.ndarray, k0: int, x_init, u_before, guess_u: np.ndarray) -> WindowResult:
+        fun, m, n, N = self.fun, self.fun.model, self.n, self.N
+        nodes = _road_nodes(road, k0, n, m.substeps)
+        if nodes.shape[0] != N + 1:
+            raise BoundError("the road samples end before the window")
+        guess_u = np.clip(np.asarray(guess_u, float), m.current_min, m.current_max)
+        # The start guess: the model's own trajectory under the guessed commands (feasible).
+        states, sig = fun.simulate(x_init, step_commands(m, guess_u, u_before), nodes)
+        nslack = n - 1
+        tire, travel = fun.tire_and_travel(states[m.substeps:N:m.substeps, :N_MECH], nodes[m.substeps:N:m.substeps])
+        st, ss = fun.violations(tire, travel)
+        w0 = np.concatenate([states.ravel(), sig[:, 5:9].ravel() / FORCE_SCALE_N, guess_u.ravel(),
+                             st.ravel() if nslack else [], ss.ravel() if nslack else []])
+        p = np.concatenate([np.asarray(x_init, float), np.asarray(u_before, float), nodes.ravel()])
+        sol = self.solver(x0=w0, p=p, **self._bounds)
+        stats = self.solver.stats()
+        wopt = np.asarray(sol["x"]).ravel()
+        nX, nF, nU, _ = self._sizes
+        x_opt = wopt[:nX].reshape(N + 1, m.n_state)
+        u_opt = np.clip(wopt[nX + nF:nX + nF + nU].reshape(n, 4), m.current_min, m.current_max)
+        return WindowResult(u_opt, x_opt[::m.substeps], str(stats.get("return_status")),
+                            int(stats.get("iter_count", 0)), float(sol["f"]))
+
+
+_SOLVERS: dict = {}
+
+
+def window_solver(fun: _Functions, n: int) -> WindowSolver:
+    """The window NLP of n periods for this model, built once per process: it depends only on
+    the vehicle's model (not on the road, the seed or the start), and building it is the costly
+    part of a short drive."""
     m = fun.model
-    nx = m.n_state
-    total = n if total_intervals is None else total_intervals
-    T = total * m.period_s
-    opti = ca.Opti()
-    X = opti.variable(nx, n + 1)
-    U = opti.variable(4, n)
-    St = opti.variable(4, n)   # tire tension slack at the start of each period (after the first)
-    Ss = opti.variable(4, n)   # travel beyond a stop
-    R_all = np.hstack([_road_block(road, k0 + k, m.substeps) for k in range(n)])
-    width = 2 * m.substeps + 1
-    R_mat = ca.DM(np.concatenate([R_all[:, k * width:(k + 1) * width] for k in range(n)], axis=1))
-    U_prev = ca.horzcat(ca.DM(u_before), U[:, :n - 1])
-    pmap = fun.period.map(n)
-    Xn, C, tire, travel = pmap(X[:, :n], U_prev, U, R_mat)
-    opti.subject_to(X[:, 0] == ca.DM(x_init))
-    opti.subject_to(X[:, 1:] == Xn)
-    opti.subject_to(opti.bounded(m.current_min, ca.vec(U), m.current_max))
-    opti.subject_to(ca.vec(St) >= 0)
-    opti.subject_to(ca.vec(Ss) >= 0)
-    # Soft constraints at every node but the fixed first one (it is the previous window's).
-    bump = ca.repmat(ca.DM(m.travel_bump_m), 1, n)
-    reb = ca.repmat(ca.DM(m.travel_rebound_m), 1, n)
-    if n > 1:
-        opti.subject_to(ca.vec(tire[:, 1:] + St[:, 1:]) >= 0)
-        opti.subject_to(ca.vec(travel[:, 1:] - bump[:, 1:] - Ss[:, 1:]) <= 0)
-        opti.subject_to(ca.vec(reb[:, 1:] - travel[:, 1:] - Ss[:, 1:]) <= 0)
-    opti.subject_to(ca.vec(St[:, 0]) == 0)
-    opti.subject_to(ca.vec(Ss[:, 0]) == 0)
-    objective = (ca.sum2(C) / T + W_LIFT / total * ca.sumsqr(St) + W_STOP / total * ca.sumsqr(Ss))
-    opti.minimize(objective)
-    opti.set_initial(U, guess_u.T)
-    if guess_x is not None:
-        opti.set_initial(X, guess_x.T)
-    opti.solver("ipopt", {"expand": False, "print_time": False},
-                {"print_level": 0, "sb": "yes", "max_iter": IPOPT_MAX_ITER, "tol": IPOPT_TOL,
-                 "acceptable_iter": 0, "linear_solver": "mumps", "mu_strategy": "adaptive",
-                 })
-    try:
-        sol = opti.solve()
-        stats = sol.stats()
-        u_opt, x_opt, obj = sol.value(U), sol.value(X), float(sol.value(objective))
-    except RuntimeError:
-        # Not converged (e.g. the iteration limit): the last iterate is still a command sequence
-        # within its bounds; the status says so.
-        stats = opti.stats()
-        u_opt, x_opt, obj = opti.debug.value(U), opti.debug.value(X), float(opti.debug.value(objective))
-    u_opt = np.clip(np.asarray(u_opt).reshape(4, n), m.current_min, m.current_max).T
-    return WindowResult(u_opt, np.asarray(x_opt).reshape(nx, n + 1).T, str(stats.get("return_status")),
-                        int(stats.get("iter_count", 0)), obj)
+    key = (n, m.substeps, m.dead_substeps, m.period_s, m.current_min, m.current_max, m.current_sat,
+           m.friction_N, m.friction_v, m.l_pitch, m.l_roll,
+           *(np.asarray(a, float).tobytes() for a in (fun.Phi, fun.G0, fun.G1, fun.Cy, fun.Dy, m.C_vel,
+                                                      m.C_tire, m.D_tire, m.C_travel, m.tire_static_m,
+                                                      m.travel_bump_m, m.travel_rebound_m, m.valve_fit)))
+    solver = _SOLVERS.get(key)
+    if solver is None:
+        solver = _SOLVERS[key] = WindowSolver(fun, n)
+    return solver
+
+
+def solve_window(fun: _Functions, road: np.ndarray, k0: int, n: int, x_init: np.ndarray,
+                 u_before: np.ndarray, guess_u: np.ndarray) -> WindowResult:
+    """One window on its own (a solver built for it): control periods k0 .. k0 + n - 1 from
+    state x_init, the command u_before acting before k0 (fixed). The cost is normalised as in
+    ``model_cost`` over the window."""
+    return window_solver(fun, n).solve(
+        road, k0, x_init, u_before, guess_u)
 
 
 def _simulate_states(fun: _Functions, road, commands, k0, x_init, u_before):
-    """Node states of the model under ``commands`` from period k0 on."""
+    """Period-boundary states of the model under ``commands`` from period k0 on."""
     m = fun.model
-    x = np.asarray(x_init, float)
-    out = [x]
-    u_prev = u_before
-    for k in range(commands.shape[0]):
-        x = np.asarray(fun.period(x, u_prev, commands[k], _road_block(road, k0 + k, m.substeps))[0]).ravel()
-        out.append(x)
-        u_prev = commands[k]
-    return np.array(out)
+    n = commands.shape[0]
+    states, _ = fun.simulate(x_init, step_commands(m, np.asarray(commands, float), u_before),
+                             _road_nodes(road, k0, n, m.substeps))
+    return states[::m.substeps]
 
 
 def optimise(fun: _Functions, road: np.ndarray, n_total: int, *, window: int, commit: int,
              initial_current: float, progress=None) -> dict:
     """Receding horizon with full preview over the whole drive: windows of ``window`` periods,
-    ``commit`` of them kept each time. Start guess: ``initial_current`` everywhere."""
+    ``commit`` of them kept each time, the next window starting from the model's state at the
+    end of the kept part and from the solved tail as its start guess. Every window has the same
+    length (one NLP): the last one previews the road past the drive's end, so ``road`` must reach
+    ``n_total + window`` periods. A window over a flat road from rest is not solved: there the
+    model does not move whatever the commands, which stay at ``initial_current``."""
     m = fun.model
     if not 0 < commit <= window:
         raise BoundError("the committed part of a window must be positive and not longer than the window")
+    if road.shape[0] < 2 * m.substeps * (n_total + window) + 1:
+        raise BoundError("the road samples must reach one window past the drive's end")
     nx = m.n_state
     commands = np.zeros((n_total, 4))
     x = np.zeros(nx)
     u_before = np.full(4, float(m.current_min))   # the drivers start de-energised (softest)
     x[N_MECH:N_MECH + 4] = u_before
-    guess = np.full((n_total, 4), float(initial_current))
+    guess = np.full((n_total + window, 4), float(initial_current))
     windows = []
     k0 = 0
     while k0 < n_total:
-        n = min(window, n_total - k0)
-        keep = n if k0 + n >= n_total else min(commit, n)
-        gu = guess[k0:k0 + n]
-        gx = _simulate_states(fun, road, gu, k0, x, u_before)
-        res = solve_window(fun, road, k0, n, x, u_before, gu, gx, total_intervals=n_total)
+        keep = min(commit, n_total - k0)
+        nodes = _road_nodes(road, k0, window, m.substeps)
+        if not np.any(nodes) and not np.any(x[:N_MECH]) and not np.any(x[N_MECH + N_VALVE:]):
+            res = WindowResult(guess[k0:k0 + window].copy(), None, "flat_road_at_rest", 0, 0.0)
+        else:
+            res = window_solver(fun, window).solve(road, k0, x, u_before, guess[k0:k0 + window])
         commands[k0:k0 + keep] = res.commands[:keep]
         # The solved tail is the next window's start guess.
-        guess[k0 + keep:k0 + n] = res.commands[keep:]
+        guess[k0 + keep:k0 + window] = res.commands[keep:]
         x = _simulate_states(fun, road, res.commands[:keep], k0, x, u_before)[-1]
         u_before = res.commands[keep - 1]
-        windows.append({"start_s": round(k0 * m.period_s, 6), "periods": n, "kept": keep,
+        windows.append({"start_s": round(k0 * m.period_s, 6), "periods": window, "kept": keep,
                         "status": res.status, "iterations": res.iterations})
         if progress is not None:
             progress(windows[-1])
@@ -637,9 +754,10 @@ def run_bound(config, track: str, speed_kmh: float | None, seed: int, out_dir: P
     if abs(model.dead_substeps * model.h - model.dead_time_s) > 1e-9:
         raise BoundError(f"the valve dead time {model.dead_time_s} s is not a multiple of the model step {model.h} s")
     fun = _Functions(model)
-    road = road_samples(plant, n_total, model)
+    window_periods = max(1, int(round(window_s / period)))
+    road = road_samples(plant, n_total + window_periods, model)
     start = 0.5 * (model.current_min + model.current_max) if initial_current_A is None else float(initial_current_A)
-    opt = optimise(fun, road, n_total, window=max(1, int(round(window_s / period))),
+    opt = optimise(fun, road, n_total, window=window_periods,
                    commit=max(1, int(round(commit_s / period))), initial_current=start, progress=progress)
     commands = opt["commands"]
     u0 = np.full(4, model.current_min)

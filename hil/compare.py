@@ -40,6 +40,13 @@ NF_TRACK_METRIC = {"nf-heave": "heave_rms", "nf-pitch": "pitch_rms", "nf-roll": 
 # The issue's targets against the best fixed setting, evaluated, never tuned towards.
 BEST_FIXED_HEAVE_CASES = ("iso-rough@10", "iso-smooth@15")
 BEST_FIXED_HEAVE_LIMIT = 0.90
+# The clairvoyant semi-active optimum (hil.bound), the row ``--bound`` adds, and the share of the
+# gap between the best fixed setting and it that comfort-ra has to close (issue target).
+BOUND = "bound"
+BOUND_CASES = ("iso-rough@10", "iso-smooth@15", "washboard-sym@10", "bump-sym@8")
+GAP_TARGET = 0.85
+# The metrics the gap is reported on: (key, sub-key or None, label).
+GAP_METRICS = (("heave_rms", None, "heave"), ("aw_seat", "z", "seat Wk z"))
 
 
 @dataclass(frozen=True)
@@ -80,6 +87,14 @@ def _run_one(job: tuple) -> tuple[str, str, dict]:
     from hil.harness import run_closed_loop  # noqa: PLC0415  (imported in the worker)
     config, case_key, controller, duration_s, seed, out_dir, vehicle = job
     case = CASE_BY_KEY[case_key]
+    if controller == BOUND:
+        from hil.bound import run_bound  # noqa: PLC0415  (casadi, the sim extra)
+        import sys  # noqa: PLC0415
+        run_bound(config, case.track, case.speed_kmh, seed, Path(out_dir), duration_s=duration_s,
+                  vehicle=vehicle,
+                  progress=lambda w: print(f"bound {case_key} ({vehicle}): window at {w['start_s']:g} s: "
+                                           f"{w['status']}, {w['iterations']} iterations", file=sys.stderr, flush=True))
+        return case_key, controller, json.loads((Path(out_dir) / "metrics.json").read_text("utf-8"))
     metrics = run_closed_loop(config, controller, case.track, case.speed_kmh, duration_s, seed,
                               out_dir=Path(out_dir), vehicle=vehicle)
     return case_key, controller, metrics
@@ -215,6 +230,64 @@ def best_fixed_targets(results: dict[str, dict[str, dict]], controller: str = "s
                     "description": f"{controller} {metric} / best fixed setting's ({found[0] if found else '–'}), {case}",
                     "value": None if r is None else float(f"{r:.6g}"), "limit": "<= 1.0",
                     "pass": None if r is None else bool(r <= 1.0)})
+    return out
+
+
+def gap_closed(best_fixed_value, controller_value, bound_value):
+    """The share of the gap between the best fixed setting and the bound that a controller closes:
+    (best fixed - controller) / (best fixed - bound); 1 at the bound, 0 at the best fixed
+    setting, negative when worse than it. None when a value is missing or the bound is not below
+    the best fixed setting (no gap to close)."""
+    if best_fixed_value is None or controller_value is None or bound_value is None:
+        return None
+    gap = best_fixed_value - bound_value
+    if not gap > 0:
+        return None
+    return (best_fixed_value - controller_value) / gap
+
+
+def _value(run: dict | None, key: str, sub: str | None):
+    if not run:
+        return None
+    v = run.get(key)
+    return v.get(sub) if sub is not None and isinstance(v, dict) else v
+
+
+def gap_markdown(results: dict[str, dict[str, dict]], controllers=SEMI_ACTIVE, vehicle: str = NOMINAL_VEHICLE) -> str:
+    """Per case with a bound and a best fixed setting: the bound's, the best fixed setting's and
+    every controller's value, and the gap each controller closes, on each of GAP_METRICS."""
+    lines = [f"### Against the bound: the gap closed ({vehicle} vehicle)", "",
+             "gap closed = (best fixed − controller) / (best fixed − bound); 100 % is the bound "
+             "(clairvoyant semi-active optimum, replayed in the plant), 0 % the best fixed setting.", ""]
+    for key, sub, label in GAP_METRICS:
+        head = ["case", "bound", "best fixed"] + [f"{k}" for k in controllers] + [f"{k} gap closed" for k in controllers]
+        lines += [f"{label}:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for case, runs in results.items():
+            bound_v, best_v = _value(runs.get(BOUND), key, sub), _value(runs.get(BEST_FIXED), key, sub)
+            if bound_v is None or best_v is None:
+                continue
+            values = [_value(runs.get(k), key, sub) for k in controllers]
+            gaps = [gap_closed(best_v, v, bound_v) for v in values]
+            cells = [case, _fmt(bound_v), f"{_fmt(best_v)} ({runs[BEST_FIXED].get('best_fixed_controller', '')})"]
+            cells += [_fmt(v) for v in values] + ["–" if g is None else f"{100 * g:.0f} %" for g in gaps]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def gap_targets(results: dict[str, dict[str, dict]], controller: str = "comfort-ra") -> list[dict]:
+    """The issue's target against the bound: ``controller`` closes >= GAP_TARGET of the heave gap
+    on every case that has a bound."""
+    out = []
+    for case, runs in results.items():
+        if BOUND not in runs:
+            continue
+        g = gap_closed(_value(runs.get(BEST_FIXED), "heave_rms", None),
+                       _value(runs.get(controller), "heave_rms", None), runs[BOUND].get("heave_rms"))
+        out.append({"name": f"heave_gap_closed_{case.replace('@', '_').replace('-', '_')}",
+                    "description": f"{controller}: share of the heave gap between the best fixed setting and the bound, {case}",
+                    "value": None if g is None else float(f"{g:.6g}"), "limit": f">= {GAP_TARGET}",
+                    "pass": None if g is None else bool(g >= GAP_TARGET)})
     return out
 
 
@@ -400,9 +473,16 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict, m
     if has_fixed:
         targets += best_fixed_targets(results)
         targets += best_fixed_targets(results, "comfort-ra")
+    has_bound = has_fixed and any(BOUND in runs for runs in results.values())
+    if has_bound:
+        targets += gap_targets(results)
     md, table_data = comparison_tables(results, controllers)
     if has_fixed:
         md += "\n" + best_fixed_markdown(results)
+    if has_bound:
+        md += "\n" + gap_markdown(results)
+        if mismatched is not None and any(BOUND in runs for runs in mismatched.values()):
+            md += "\n" + gap_markdown(mismatched, vehicle=ROBUSTNESS_VEHICLE)
     robustness = None
     if mismatched is not None:
         robust_md, robustness = robustness_table(results, mismatched, controllers)
@@ -422,7 +502,7 @@ def _write_outputs(results, out_dir: Path, *, config, controllers, meta: dict, m
               "## Targets", "", targets_markdown(targets), ""]
     text = "\n".join(header) + "\n## Tables\n\n" + md
     result = {**meta, "targets": targets, "tables": table_data, "charts": charts,
-              "runs": {case: {k: results[case][k] for k in (*controllers, *meta.get("fixed_sweep", ()))
+              "runs": {case: {k: results[case][k] for k in (*controllers, *meta.get("fixed_sweep", ()), BOUND)
                               if k in results[case]} for case in results},
               "complete": all(k in results[c] for c in results for k in controllers)}
     if mismatched is not None:
@@ -449,18 +529,21 @@ def provenance(config) -> dict:
 
 def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | None = None, seed: int = 1,
                    fixed_currents=FIXED_SWEEP_A, robustness: bool = True, cases=None,
-                   scheduler: str | None = None) -> dict:
+                   scheduler: str | None = None, bound: bool = False, duration_s: float | None = None) -> dict:
     """Every case for every controller and every fixed setting of ``fixed_currents`` (empty: no
     sweep, no best-fixed column), on the nominal vehicle and (``robustness``) on the mismatched
-    one."""
-    duration = QUICK_DURATION_S if quick else None
+    one; with ``bound``, also the clairvoyant bound of every case (``hil.bound``, the costly
+    part: minutes per case) and the gap each controller closes. ``duration_s``: seconds on the
+    track for every run (default: each track's full length; ``quick``: QUICK_DURATION_S)."""
+    duration = QUICK_DURATION_S if quick else duration_s
     keys = [c.key for c in CASES] if cases is None else list(cases)
     fixed = fixed_controllers(fixed_currents)
-    results = run_matrix(config, keys, CONTROLLERS + fixed, out_dir, duration_s=duration,
+    runs = CONTROLLERS + fixed + ((BOUND,) if bound else ())
+    results = run_matrix(config, keys, runs, out_dir, duration_s=duration,
                          seed=seed, jobs=jobs, desc="compare", scheduler=scheduler)
     mismatched = None
     if robustness:
-        mismatched = run_matrix(config, keys, CONTROLLERS + fixed, out_dir, duration_s=duration, seed=seed,
+        mismatched = run_matrix(config, keys, runs, out_dir, duration_s=duration, seed=seed,
                                 jobs=jobs, desc=f"compare ({ROBUSTNESS_VEHICLE})", vehicle=ROBUSTNESS_VEHICLE,
                                 scheduler=scheduler)
     columns = CONTROLLERS
@@ -470,7 +553,9 @@ def run_comparison(config, out_dir: Path, *, quick: bool = False, jobs: int | No
             add_best_fixed(mismatched, fixed)
         columns = CONTROLLERS + (BEST_FIXED,)
     meta = {"name": "compare", "title": "Comparison with [T] tables 5-11", "seed": seed, "quick": quick,
-            "duration_note": f"{QUICK_DURATION_S} s on the track (--quick)" if quick else "each track's full duration",
+            "duration_note": (f"{QUICK_DURATION_S} s on the track (--quick)" if quick
+                              else f"{duration_s:g} s on the track (--duration)" if duration_s is not None
+                              else "each track's full duration"),
             "fixed_sweep": list(fixed)}
     return _write_outputs(results, out_dir, config=config, controllers=columns, meta=meta,
                           mismatched=mismatched)

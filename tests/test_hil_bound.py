@@ -36,7 +36,7 @@ def problem():
     x0 = np.zeros(model.n_state)
     x0[bound.N_MECH:bound.N_MECH + 4] = 1.0
     x_init = bound._simulate_states(fun, road, np.full((K0, 4), 1.0), 0, x0, u_before)[-1]
-    return {"config": config, "model": model, "fun": fun, "road": road, "x_init": x_init, "u_before": u_before}
+    return {"config": config, "plant": plant, "model": model, "fun": fun, "road": road, "x_init": x_init, "u_before": u_before}
 
 
 def _window_cost(p, commands):
@@ -60,15 +60,23 @@ def test_valve_law_only_dissipates_and_fits_the_plant_damper(problem):
     fun, m = problem["fun"], problem["model"]
     for current in (0.0, 0.7, 2.0):
         for v in np.linspace(-1.5, 1.5, 61):
-            x = np.zeros(m.n_state)
-            x[bound.N_MECH:bound.N_MECH + 4] = current
-            # a strut velocity on every corner through the body's heave rate
-            x[7] = -v / float(m.C_vel[0, 7]) if m.C_vel[0, 7] != 0 else 0.0
-            _, _, force, vel, _ = fun.f(x, np.full(4, current), np.zeros(8))
-            assert np.all(np.asarray(force).ravel() * np.asarray(vel).ravel() >= 0.0)
+            force = np.asarray(fun.damper(np.full(4, v), np.full(4, current))).ravel()
+            assert np.all(force * v >= 0.0)
     for name, err in m.valve_fit_error.items():
         if isinstance(err, dict):
             assert err["rms_rel"] < 0.05, name
+
+
+def test_discrete_model_matches_the_continuous_one_at_a_finer_step(problem):
+    """The exact discretisation with the force held over a step: halving the step changes a
+    fixed setting's cost by little (the held force is not what decides the bound)."""
+    m = problem["model"]
+    fine = bound._Functions(bound.BoundModel(**{**m.__dict__, "substeps": 2 * m.substeps}))
+    coarse_cost = _window_cost(problem, np.full((N, 4), 1.0)).cost
+    road = bound.road_samples(problem["plant"], K0 + N + 1, fine.model)
+    fine_cost = bound.model_cost(fine, road[4 * m.substeps * K0:], np.full((N, 4), 1.0),
+                                 u_before=problem["u_before"], x_init=problem["x_init"]).cost
+    assert abs(fine_cost - coarse_cost) <= 0.05 * coarse_cost
 
 
 def test_the_linearised_plant_has_its_body_and_wheel_modes(problem):
@@ -92,9 +100,11 @@ def test_bound_no_worse_than_any_fixed_setting(problem, solution):
         assert opt <= fixed * (1 + 1e-6), current
 
 
-def test_bound_no_worse_than_sky_ra_on_the_same_model(problem, solution, tmp_path_factory):
-    out = tmp_path_factory.mktemp("skyra")
-    run_closed_loop(problem["config"], "sky-ra", "iso-rough", 10.0, (K0 + N + 2) * PERIOD, 1,
+@pytest.mark.parametrize("controller", ["sky-ra", "comfort-ra"])
+def test_bound_no_worse_than_a_shipped_controller_on_the_same_model(problem, solution, tmp_path_factory,
+                                                                     controller):
+    out = tmp_path_factory.mktemp(controller)
+    run_closed_loop(problem["config"], controller, "iso-rough", 10.0, (K0 + N + 2) * PERIOD, 1,
                     out_dir=out, write_report=False)
     trace = read_bus_trace(out / "can.log")
     # A command stamped k P acts as period k's command.
@@ -103,7 +113,7 @@ def test_bound_no_worse_than_sky_ra_on_the_same_model(problem, solution, tmp_pat
     for k, cmd in zip(index, trace.cmd_current_A):
         sky[k:] = cmd
     sky_window = sky[K0:K0 + N]
-    assert np.ptp(sky_window) > 0.0       # sky-ra really switched in this window
+    assert np.ptp(sky_window) > 0.0       # the controller really switched in this window
     opt = _window_cost(problem, solution.commands).cost
     assert opt <= _window_cost(problem, sky_window).cost * (1 + 1e-6)
 

@@ -61,3 +61,14 @@ def test_a_trigger_without_realtime_is_one_line_and_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--realtime" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_compare_refuses_an_unknown_case_and_a_bound_without_the_fixed_sweep(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["compare", "--cases", "iso-rough@10,no-such@1", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "unknown case no-such@1" in " ".join(capsys.readouterr().err.split())
+    pytest.importorskip("casadi")
+    assert cli.main(["compare", "--bound", "--fixed-currents", "none", "--cases", "bump-sym@8",
+                     "--out", str(tmp_path)]) == 2
+    assert "--bound needs the fixed sweep" in capsys.readouterr().err

@@ -125,3 +125,33 @@ def test_the_mismatched_runs_have_their_own_directory(tmp_path):
     assert compare.run_dir(tmp_path, "iso-rough@10", "sky-ra") == tmp_path / "runs" / "iso-rough_at_10" / "sky-ra"
     assert compare.run_dir(tmp_path, "iso-rough@10", "sky-ra", "mismatch") == (
         tmp_path / "runs-mismatch" / "iso-rough_at_10" / "sky-ra")
+
+
+def test_gap_closed_is_the_share_of_the_gap_between_best_fixed_and_bound():
+    assert compare.gap_closed(1.0, 0.8, 0.6) == pytest.approx(0.5)
+    assert compare.gap_closed(1.0, 0.6, 0.6) == pytest.approx(1.0)      # at the bound
+    assert compare.gap_closed(1.0, 1.0, 0.6) == pytest.approx(0.0)      # no better than fixed
+    assert compare.gap_closed(1.0, 1.2, 0.6) == pytest.approx(-0.5)     # worse than fixed
+    assert compare.gap_closed(1.0, 0.8, 1.0) is None                    # no gap to close
+    assert compare.gap_closed(1.0, 0.8, 1.1) is None
+    assert compare.gap_closed(None, 0.8, 0.6) is None
+    assert compare.gap_closed(1.0, None, 0.6) is None
+
+
+def test_the_bound_row_gives_every_controller_its_gap_and_comfort_ra_its_target():
+    results = copy.deepcopy(_results())
+    for current, h in zip((0.0, 0.5, 1.0), (1.2, 1.0, 1.1)):
+        results["iso-rough@10"][f"fixed:{current:g}"] = _run(h, seat_z=1.0)
+    compare.add_best_fixed(results, ("fixed:0", "fixed:0.5", "fixed:1"))
+    results["iso-rough@10"][compare.BOUND] = _run(0.8, seat_z=0.8)
+    md = compare.gap_markdown(results)
+    heave = md.split("seat Wk z:")[0]
+    row = next(line for line in heave.splitlines() if line.startswith("| iso-rough@10"))
+    # sky-cg, sky-ra 0.9 -> 50 %; comfort-ra 0.85 -> 75 %
+    assert row.rstrip(" |").split(" | ")[-3:] == ["50 %", "50 %", "75 %"]
+    assert "washboard-asym@10" not in md        # no bound there: no row
+    (target,) = compare.gap_targets(results)
+    assert target["value"] == pytest.approx(0.75) and target["pass"] is False
+    results["iso-rough@10"]["comfort-ra"]["heave_rms"] = 0.82
+    (target,) = compare.gap_targets(results)
+    assert target["value"] == pytest.approx(0.9) and target["pass"] is True
