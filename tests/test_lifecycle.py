@@ -413,14 +413,20 @@ def test_every_way_out_sends_the_fail_safe_command_once_and_flushes_the_log(
     elif how == "KeyboardInterrupt":
         monkeypatch.setattr(runner.ControllerCore, "cycle", _fail_after(20, KeyboardInterrupt))
     elif how == "frame handling raises":
-        plain = runner.ControllerCore.on_frame
-        seen = []
+        # the frame handling fails once the loop has run 20 cycles (counted, not timed: on a
+        # loaded machine 50 frames can arrive before the first cycle runs)
+        plain_on_frame, plain_cycle = runner.ControllerCore.on_frame, runner.ControllerCore.cycle
+        cycles = []
+
+        def cycle(self, *args, **kwargs):
+            cycles.append(1)
+            return plain_cycle(self, *args, **kwargs)
 
         def on_frame(self, *args, **kwargs):
-            seen.append(1)
-            if len(seen) > 50:
+            if len(cycles) > 20:
                 raise ValueError("injected")
-            return plain(self, *args, **kwargs)
+            return plain_on_frame(self, *args, **kwargs)
+        monkeypatch.setattr(runner.ControllerCore, "cycle", cycle)
         monkeypatch.setattr(runner.ControllerCore, "on_frame", on_frame)
     state_file = tmp_path / "learnt-state.json"
     seeded_at = time.time() - 100.0
