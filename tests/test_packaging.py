@@ -131,18 +131,22 @@ def test_a_verb_whose_extra_is_missing_exits_2_without_a_traceback(tmp_path):
     assert out.stderr == "error: 'monitor' needs the [monitor] extra: pip install 'susp-controller[monitor]'\n"
 
 
-def test_plant_script_without_the_sim_extra_is_one_line(tmp_path, monkeypatch, capsys):
-    blocked = {name: None for name in ("scipy", "numba")}   # None in sys.modules: import fails
-    for name in [m for m in sys.modules if m == "plant_sim" or m.startswith("plant_sim.")]:
-        monkeypatch.delitem(sys.modules, name)
-    for name, value in blocked.items():
-        monkeypatch.setitem(sys.modules, name, value)
-    monkeypatch.setattr(sys, "argv", ["susp-plant", "modes"])
-    assert extras.plant_main() == 2
-    assert "needs the [sim] extra: pip install 'susp-controller[sim]'" in capsys.readouterr().err
-    monkeypatch.setattr(sys, "argv", ["susp-plant", "--version"])
-    assert extras.plant_main() == 0
-    assert capsys.readouterr().out == f"susp-plant {firmware_py.__version__}\n"
+def test_plant_script_without_the_sim_extra_is_one_line(tmp_path):
+    # a process of its own: importing plant_sim with numba and scipy blocked, in this process,
+    # would leave a second copy of its modules behind for the tests that follow
+    env = _without(tmp_path, "numba")
+    (tmp_path / "scipy").mkdir()
+    (tmp_path / "scipy" / "__init__.py").write_text("raise ModuleNotFoundError('No module named scipy', name='scipy')\n")
+    script = "import sys; from firmware_py import extras; sys.argv = ['susp-plant'] + sys.argv[1:]; sys.exit(extras.plant_main())"
+    out = subprocess.run([sys.executable, "-c", script, "modes"], capture_output=True, text=True, env=env,
+                         timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert "needs the [sim] extra: pip install 'susp-controller[sim]'" in out.stderr
+    assert "Traceback" not in out.stderr
+    out = subprocess.run([sys.executable, "-c", script, "--version"], capture_output=True, text=True, env=env,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == f"susp-plant {firmware_py.__version__}\n"
 
 
 def test_plant_module_version_needs_no_sim_extra(tmp_path):
