@@ -87,6 +87,17 @@ def process_context():
     return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
 
 
+def add_scheduler_arguments(parser, *, retries_default: int = 2) -> None:
+    """``--scheduler`` and ``--retries``, the same on every batch command (as python-can's
+    ``can.cli.add_bus_arguments`` gives every tool the same bus arguments)."""
+    parser.add_argument("--scheduler", default=None,
+                        help="'local' (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler); "
+                             "default: a local process pool")
+    parser.add_argument("--retries", type=int, default=retries_default,
+                        help="Dask: retries of a task that raised (a lost worker's task is "
+                             f"rescheduled anyway); default {retries_default}")
+
+
 def make_executor(workers: int | None = None, scheduler: str | None = None, *,
                   retries: int = 0) -> Executor:
     """The executor for ``workers`` and ``scheduler`` (see the module text). Raises ImportError

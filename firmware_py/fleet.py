@@ -36,6 +36,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from firmware_py.executor import add_scheduler_arguments
+
 EXIT_OK = 0
 EXIT_DIFFERENT = 1
 EXIT_USAGE = 2
@@ -596,12 +598,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="a reference replay-batch output directory to compare with")
     parser.add_argument("--workers", type=int, default=None,
                         help="worker processes (default: the CPU count; 0 = this process)")
-    parser.add_argument("--scheduler", default=None,
-                        help="'local' (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler); "
-                             "default: a local process pool")
-    parser.add_argument("--retries", type=int, default=2,
-                        help="Dask: retries of a task that raised (a lost worker's task is "
-                             "rescheduled anyway); default 2")
+    add_scheduler_arguments(parser)
     parser.add_argument("--format", dest="output_format", default=".log", choices=OUTPUT_FORMATS,
                         help="replay output format (default .log, candump)")
     parser.add_argument("--config", help="configuration file (merged over the defaults)")

@@ -40,6 +40,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from firmware_py.executor import add_scheduler_arguments
+
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_FAILED = 3
@@ -443,9 +445,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--config", help="configuration file the grid's keys are merged over")
     parser.add_argument("--workers", type=int, default=None,
                         help="worker processes (default: the CPU count; 1 = this process)")
-    parser.add_argument("--scheduler", default=None,
-                        help="'local' (a Dask LocalCluster) or tcp://HOST:PORT (a Dask scheduler)")
-    parser.add_argument("--retries", type=int, default=2, help="Dask: retries of a failed task")
+    add_scheduler_arguments(parser)
     parser.add_argument("-v", "--verbose", action="store_true", help="tracebacks on errors")
     return parser.parse_args(argv)
 
