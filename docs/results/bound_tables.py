@@ -97,6 +97,39 @@ def other_table(out: Path, vehicle: str) -> list[str]:
     return lines
 
 
+def targets_table(out: Path, vehicle: str, controller: str = "comfort-ra") -> list[str]:
+    """The issue's targets of comfort-ra, evaluated (never tuned towards) on every row with a bound."""
+    head = ["case", "seed", "heave gap closed ≥ 85 %", "pitch ≤ sky-ra", "roll ≤ sky-ra", "seat Wk z ≤ sky-ra",
+            "rattlespace ≤ best fixed", "no end-stop hit where a fixed setting has none", "lift-off ≤ best fixed"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def verdict(ok, text):
+        return f"{'met' if ok else 'missed'} ({text})"
+
+    for seed in seeds(out):
+        results = load(out, seed, vehicle)
+        for case in compare.BOUND_CASES:
+            runs = results[case]
+            ours, sky, best = runs.get(controller), runs.get("sky-ra"), runs.get(compare.BEST_FIXED)
+            if compare.BOUND not in runs or not ours or not sky or not best:
+                continue
+            gap = compare.gap_closed(best["heave_rms"], ours["heave_rms"], runs[compare.BOUND]["heave_rms"])
+            cells = [case, str(seed), "–" if gap is None else verdict(gap >= compare.GAP_TARGET, pct(gap))]
+            for key, sub in (("pitch_rms", None), ("roll_rms", None), ("aw_seat", "z")):
+                a, b = value(ours, key, sub), value(sky, key, sub)
+                cells.append(verdict(a <= b, f"{fmt(a)} vs {fmt(b)}"))
+            a, b = ours["rattlespace_max_pct"], best["rattlespace_max_pct"]
+            cells.append(verdict(a <= b, f"{a:.1f} vs {b:.1f} %"))
+            clean = [k for k in FIXED if k in runs and runs[k].get("end_stop_hits_total") == 0]
+            hits = ours.get("end_stop_hits_total")
+            cells.append(verdict(hits == 0 or not clean,
+                                 f"{hits} hits; fixed without: {', '.join(clean) if clean else 'none'}"))
+            a, b = ours["lift_off_s"], best["lift_off_s"]
+            cells.append(verdict(a <= b, f"{a:.3f} vs {b:.3f} s"))
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def solver_table(out: Path, vehicle: str) -> list[str]:
     head = ["case", "seed", "simulated s", "solver wall s", "wall s / simulated s", "windows solved",
             "iterations", "model cost", "model error heave / pitch / roll"]
@@ -122,7 +155,8 @@ def main(argv: list[str]) -> None:
         vehicle, argv = argv[1], argv[2:]
     outs = [Path(a) for a in argv]
     for title, table in (("Heave RMS [m/s²] and the gap closed", heave_table),
-                         ("The other targets: bound, best fixed, sky-ra, comfort-ra", other_table),
+                         ("The other metrics: bound, best fixed, sky-ra, comfort-ra", other_table),
+                         ("comfort-ra against the issue's targets", targets_table),
                          ("The bound's solver", solver_table)):
         print(f"### {title} ({vehicle} vehicle)\n")
         rows = [table(out, vehicle) for out in outs]
