@@ -45,6 +45,7 @@ SOCKET_INTERFACES = ("socketcan", "udp_multicast")
 SYSFS_DROP_COUNTERS = ("rx_dropped", "rx_over_errors", "rx_fifo_errors")
 # the section of a can.rc / ~/.canrc that python-can's load_config reads for this program
 PYTHON_CAN_CONTEXT = "susp-controller"
+PYTHON_CAN_CONFIGURATION = "python-can configuration"   # a BusSpec source: can.rc or CAN_* variables
 # the namespace attributes can.cli.add_bus_arguments defines (without --filter)
 BUS_ARGUMENTS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "bus_kwargs")
 NO_INTERFACE_FIX = ('give -i/--interface (e.g. -i socketcan -c can0, -i pcan -c PCAN_USBBUS1), '
@@ -199,7 +200,7 @@ def _resolve_bus_spec(config, interface: str | None, channel: str | None, option
                           f"unusable: {exc}: fix it, or give --interface") from None
     extra = {k: v for k, v in pc.items() if k not in ("interface", "channel") and v is not None}
     chan = channel or pc.get("channel") or bus_cfg.channel
-    return BusSpec(str(pc["interface"]), str(chan), "python-can configuration", {**kwargs, **extra, **cli})
+    return BusSpec(str(pc["interface"]), str(chan), PYTHON_CAN_CONFIGURATION, {**kwargs, **extra, **cli})
 
 
 STANDARD_ID_MASK = 0x7FF

@@ -155,6 +155,11 @@ def render_unit(config, *, config_path: str | os.PathLike, log_path: str | os.Pa
     user_lines = (f"User={user}" if user else
                   "# No fixed account: a transient system user owns the log directory\nDynamicUser=yes")
     args = ["--trigger", trigger, *extra_args] + (["--listen-only"] if listen_only else [])
+    from firmware_py.bus import PYTHON_CAN_CONFIGURATION  # noqa: PLC0415 - as service_bus
+    if bus is not None and bus.source == PYTHON_CAN_CONFIGURATION:
+        # the service may not see the can.rc the unit was rendered from (a DynamicUser has no
+        # home directory): the unit names the bus it was checked against
+        args = ["--interface", bus.interface, "--channel", bus.channel, *args]
     if config.logging.rotate_max_bytes == 0:
         args += ["--log-rotate-bytes", str(DEFAULT_SERVICE_ROTATE_BYTES)]
     # LimitMEMLOCK=infinity in the unit lets the runner lock its memory (mlockall).

@@ -168,6 +168,26 @@ def test_service_print_without_a_config_file_renders_the_defaults_with_a_note(tm
     assert "# warning: [bus] interface = 'virtual'" in captured.err and "python-can configuration" in captured.err
 
 
+def test_a_unit_rendered_from_python_cans_configuration_names_that_bus(tmp_path, capsys, monkeypatch):
+    # the service account may not read the can.rc of whoever rendered the unit: the unit carries
+    # the interface and channel it was checked against
+    import can
+    monkeypatch.setattr(can, "rc", {})
+    for name in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".canrc").write_text("[default]\ninterface = socketcan\nchannel = can1\n")
+    config = _config_file(tmp_path)
+    assert service.main(["print", "--config", str(config)]) == 0
+    captured = capsys.readouterr()
+    assert "warning" not in captured.err
+    assert " run --config " in captured.out and " --interface socketcan --channel can1 " in captured.out
+    named = _config_file(tmp_path, '[bus]\ninterface = "socketcan"\nchannel = "can0"\n')
+    assert service.main(["print", "--config", str(named)]) == 0
+    assert "--interface" not in capsys.readouterr().out    # the configuration file names it itself
+
+
 def test_service_install_refuses_a_missing_configuration(tmp_path):
     with pytest.raises(ConfigError, match="install refuses a unit that points to no configuration"):
         service.main(["install", "--config", str(tmp_path / "absent.toml"),
