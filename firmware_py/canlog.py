@@ -25,6 +25,7 @@ and ``stop()`` flushes and stops the writer exactly once.
 """
 from __future__ import annotations
 
+import copy
 import errno
 import gzip
 import logging
@@ -129,6 +130,7 @@ class RotatingCanLog(can.SizedRotatingLogger):
     def __init__(self, base_filename: str | os.PathLike, max_bytes: int, keep: int,
                  compress: bool, **writer_kwargs: Any):
         self.names = RotationNames(base_filename)
+        self.loggable = loggable_for(base_filename)
         self.keep = keep
         # gzip'd BLF cannot be read back by python-can; BLF compresses its containers anyway.
         self.compress = compress and self.names.suffix.lower() != ".blf"
@@ -195,6 +197,7 @@ class RotatingCanLog(can.SizedRotatingLogger):
 
     # -- Listener ----------------------------------------------------------------------------
     def on_message_received(self, msg: can.Message) -> None:
+        msg = self.loggable(msg)
         with self._lock:
             super().on_message_received(msg)
 
@@ -212,14 +215,41 @@ class RotatingCanLog(can.SizedRotatingLogger):
         self._worker = None
 
 
+# python-can's BLF writer stores channel2int(msg.channel) + 1 in 16 bits
+BLF_CHANNEL_LIMIT = 0xFFFF
+
+
+def blf_loggable(msg: can.Message) -> can.Message:
+    """``msg`` as python-can's BLF writer can store it. A bus whose channel name ends in a large
+    number (a virtual bus "hil-20261218", an adapter's serial number) would make the writer raise
+    for every frame; such a frame is written on the writer's own channel instead."""
+    number = can.util.channel2int(msg.channel)
+    if number is None or 0 <= number < BLF_CHANNEL_LIMIT:
+        return msg
+    stored = copy.copy(msg)
+    stored.channel = None
+    return stored
+
+
+def _unchanged(msg: can.Message) -> can.Message:
+    return msg
+
+
+def loggable_for(path: str | os.PathLike):
+    """What a frame goes through before the writer of ``path``'s format takes it."""
+    return blf_loggable if Path(path).suffix.lower() == ".blf" else _unchanged
+
+
 class LockedLogger(can.Listener):
     """``can.Logger`` behind a lock, for a Listener fed by more than one thread."""
 
-    def __init__(self, writer: can.io.generic.MessageWriter):
+    def __init__(self, writer: can.io.generic.MessageWriter, loggable=_unchanged):
         self.writer = writer
+        self.loggable = loggable
         self._lock = threading.Lock()
 
     def on_message_received(self, msg: can.Message) -> None:
+        msg = self.loggable(msg)
         with self._lock:
             self.writer.on_message_received(msg)
 
@@ -276,7 +306,7 @@ def open_can_log(path: str | os.PathLike, logging_config: Any, **writer_kwargs: 
         return RotatingCanLog(path, logging_config.rotate_max_bytes, logging_config.rotate_count,
                               logging_config.compress_rotated, **writer_kwargs)
     RotationNames(path).preserve_existing(logging_config.rotate_count)
-    return LockedLogger(can.Logger(path, **writer_kwargs))
+    return LockedLogger(can.Logger(path, **writer_kwargs), loggable_for(path))
 
 
 # Frames a BackgroundLog holds for its writer: at the controller's ~500 frames/s, about 30 s of
@@ -334,8 +364,8 @@ class BackgroundLog(can.Listener):
                 break
             try:
                 writer.on_message_received(msg)
-            except OSError as exc:
-                self._failed(exc)
+            except Exception as exc:   # noqa: BLE001 - a disk error or a frame the format cannot hold:
+                self._failed(exc)      # counted and reported; the writer thread must go on
             else:
                 self.written += 1
                 if self._failing:
@@ -349,9 +379,12 @@ class BackgroundLog(can.Listener):
         except OSError as exc:
             self._failed(exc)
 
-    def _failed(self, exc: OSError) -> None:
+    def _failed(self, exc: Exception) -> None:
         self.write_failures += 1
-        self.last_error = f"{errno.errorcode.get(exc.errno, exc.errno)}: {exc.strerror or exc}"
+        if isinstance(exc, OSError):
+            self.last_error = f"{errno.errorcode.get(exc.errno, exc.errno)}: {exc.strerror or exc}"
+        else:
+            self.last_error = f"{type(exc).__name__}: {exc}"
         if not self._failing:
             self._failing = True
             log.error("%s write failed: %s (frames are dropped from the log; the controller "

@@ -632,6 +632,55 @@ def test_each_log_format_is_written_stopped_once_and_read_back(suffix, tmp_path,
     assert written == len(frames)
 
 
+@pytest.mark.parametrize("rotate", [False, True])
+def test_a_blf_log_holds_the_frames_of_a_bus_whose_channel_name_ends_in_a_large_number(
+        tmp_path, restore_signals, capsys, rotate):
+    # python-can's BLF writer keeps a channel number in 16 bits; "...-20261218" is beyond that
+    path = tmp_path / "run.blf"
+    code = runner.main(["--interface", "virtual", "--channel", f"hil-{uuid.uuid4().hex[:4]}-20261218",
+                        "--scenario", "demo", "--duration", "0.5", "--log", str(path), "-q",
+                        *(["--log-rotate-bytes", str(10 ** 9)] if rotate else [])])
+    out = capsys.readouterr().out
+    assert code == runner.EXIT_OK
+    with can.LogReader(str(path)) as reader:
+        frames = list(reader)
+    assert {0x110, DAMPER_CMD, SUSP_STATUS} <= {m.arbitration_id for m in frames}
+    assert "write failure" not in out
+    assert int(out.split("frame log: ")[1].split(" frames written")[0]) == len(frames)
+
+
+class RaisingWriter(can.Listener):
+    """A writer that cannot hold one frame (not a disk error: a format's own limit)."""
+
+    def __init__(self):
+        self.written = 0
+        self.stops = 0
+
+    def on_message_received(self, msg):
+        if msg.arbitration_id == SUSP_STATUS:
+            raise ValueError("cannot hold this frame")
+        self.written += 1
+
+    def stop(self):
+        self.stops += 1
+
+
+def test_a_frame_the_writer_cannot_hold_is_counted_and_the_log_goes_on(tmp_path, restore_signals):
+    writers = []
+
+    def factory(path, logging_config):
+        writers.append(RaisingWriter())
+        return writers[-1]
+
+    r, code, heard, _ = _demo_run(tmp_path, duration=0.6, log_factory=factory)
+    assert code == runner.EXIT_OK
+    (writer,) = writers
+    sent_status = sum(1 for m in heard if m.arbitration_id == SUSP_STATUS)
+    assert writer.written > 100 and writer.stops == 1           # the writer thread went on
+    assert r.core.stats.log_write_failures >= sent_status > 0   # every SUSP_STATUS counted
+    assert r.frame_log.last_error == "ValueError: cannot hold this frame"
+
+
 def test_the_rotation_option_rotates_the_log(tmp_path, restore_signals, capsys):
     code = runner.main(["--interface", "virtual", "--channel", f"life-{uuid.uuid4().hex[:8]}",
                         "--scenario", "demo", "--duration", "0.6", "--log", str(tmp_path / "run.log"),
