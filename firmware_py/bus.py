@@ -190,14 +190,13 @@ def _resolve_bus_spec(config, interface: str | None, channel: str | None, option
         return BusSpec(bus_cfg.interface, channel or bus_cfg.channel, "configuration file", {**kwargs, **cli})
     try:
         pc = can.util.load_config(context=PYTHON_CAN_CONTEXT)
-    except can.CanInterfaceNotImplementedError as exc:
-        if "None" in str(exc):
+    except (can.CanError, ValueError, TypeError, OSError) as exc:
+        # load_config rejects an interface it does not know with a CanError that quotes it,
+        # 'Unknown interface type "None"' when nothing names one
+        if str(exc).endswith('"None"'):
             raise ConfigError("bus.interface", "", f"no CAN interface given: {NO_INTERFACE_FIX}") from None
         raise ConfigError("bus.interface", "", f"python-can configuration (can.rc, CAN_* environment) is "
                           f"unusable: {exc}: fix it, or {NO_INTERFACE_FIX}") from None
-    except (can.CanError, ValueError, TypeError, OSError) as exc:
-        raise ConfigError("bus.interface", "", f"python-can configuration (can.rc, CAN_* environment) is "
-                          f"unusable: {exc}: fix it, or give --interface") from None
     extra = {k: v for k, v in pc.items() if k not in ("interface", "channel") and v is not None}
     chan = channel or pc.get("channel") or bus_cfg.channel
     return BusSpec(str(pc["interface"]), str(chan), PYTHON_CAN_CONFIGURATION, {**kwargs, **extra, **cli})
